@@ -200,6 +200,8 @@ class FixedStepLoop:
             raise ValueError(f"period_s must be > 0, got {period_s}")
         if not spin_s >= 0.0:
             raise ValueError(f"spin_s must be >= 0, got {spin_s}")
+        if not isinstance(clock(), int):
+            raise TypeError("clock must return integer nanoseconds (like time.monotonic_ns)")
         self.period_ns = max(1, round(period_s * _NS_PER_S))
         self.period_s = self.period_ns / _NS_PER_S
         self.spin_ns = round(spin_s * _NS_PER_S)

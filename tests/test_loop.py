@@ -268,6 +268,11 @@ def test_invalid_construction_is_rejected(kwargs):
         FixedStepLoop(**args)
 
 
+def test_clock_in_float_seconds_is_rejected():
+    with pytest.raises(TypeError):
+        FixedStepLoop(0.01, clock=time.monotonic)
+
+
 def test_no_allocation_per_iteration():
     loop = FixedStepLoop(0.0001, spin_s=0.0001)
 
