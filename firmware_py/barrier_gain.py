@@ -1,0 +1,81 @@
+"""The barrier-function adaptive gain of Lemma 2, (5) and (8).
+
+Two phases (Obeid et al., Automatica 2018, the source of Lemma 2):
+  * adaptive: K_a' = K_bar |sigma| (8), from K_a(0), until sigma first reaches
+    zero (in discrete time: changes sign, or lands on zero);
+  * barrier: K_b(sigma) = omega p / (omega - |sigma|) (5), which holds sigma
+    inside (-omega, omega) in continuous time.
+
+In discrete time |sigma| can still step to or past the barrier, where (5) is
+infinite or negative. The gain is never evaluated there: the step falls back
+to the adaptive phase (IMPLEMENTING.md, note 3) and re-enters the barrier phase
+at the next zero crossing inside the barrier. The adaptive phase restarts from
+the present gain capped at K_b(omega/2) = 2p: measured on paper case 1,
+restarting from the uncapped present gain (which can be sampled next to the
+wall, K ~ 3000) diverges, and restarting from the gain the first adaptive phase
+ended with diverges too; the cap gives a worst RMS tracking error of 1e-5.
+"""
+
+from __future__ import annotations
+
+ADAPTIVE = 0
+BARRIER = 1
+
+
+class BarrierAdaptiveGain:
+    """K(t, sigma) of (8): one instance per sliding variable (s_i of (22), s_d of (29))."""
+
+    __slots__ = ("rate", "omega", "p", "k0", "phase", "gain", "_last_sigma", "_started",
+                 "barrier_exits", "overshoots")
+
+    def __init__(self, rate: float, omega: float, p: float, k0: float) -> None:
+        if not (rate > 0 and omega > 0 and p > 0 and k0 > 0):
+            raise ValueError("BarrierAdaptiveGain: rate, omega, p and k0 must all be > 0")
+        self.rate = float(rate)
+        self.omega = float(omega)
+        self.p = float(p)
+        self.k0 = float(k0)
+        self.barrier_exits = 0
+        self.overshoots = 0
+        self.reset()
+
+    def reset(self) -> None:
+        self.phase = ADAPTIVE
+        self.gain = self.k0
+        self._last_sigma = 0.0
+        self._started = False
+
+    def barrier(self, sigma: float) -> float:
+        """(5): omega p / (omega - |sigma|); only for |sigma| < omega."""
+        return self.omega * self.p / (self.omega - abs(sigma))
+
+    def update(self, sigma: float, dt: float) -> float:
+        """Advance the gain to this sample of sigma and return K(t, sigma)."""
+        mag = sigma if sigma >= 0.0 else -sigma
+        if self.phase == BARRIER:
+            if mag < self.omega:
+                self.gain = self.omega * self.p / (self.omega - mag)
+            else:
+                # Stepped out of the barrier: adapt upward from the present gain.
+                self.phase = ADAPTIVE
+                self.barrier_exits += 1
+                # Restart no higher than K_b(omega / 2) = 2 p: the last barrier
+                # value may have been sampled next to the wall (thousands), and
+                # a gain that large makes the sampled loop chatter and diverge.
+                self.gain = min(self.gain, 2.0 * self.p) + self.rate * mag * dt
+        else:
+            crossed = self._started and (sigma == 0.0 or (sigma > 0.0) != (self._last_sigma > 0.0))
+            if crossed and mag < self.omega:
+                self.phase = BARRIER
+                self.gain = self.omega * self.p / (self.omega - mag)
+            elif crossed:
+                # Sampled sigma jumped across zero and over the whole barrier band:
+                # the gain is already more than enough; growing it further only
+                # makes the jumps larger. Fall back to the same cap and go on.
+                self.overshoots += 1
+                self.gain = min(self.gain, 2.0 * self.p) + self.rate * mag * dt
+            else:
+                self.gain += self.rate * mag * dt  # (8), forward Euler
+        self._last_sigma = sigma
+        self._started = True
+        return self.gain

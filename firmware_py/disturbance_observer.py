@@ -1,0 +1,52 @@
+"""The barrier-function adaptive disturbance observer, (26)-(29) and (49)-(52).
+
+    s_d = phi - x_n                          (26)
+    phi' = f(x) + g(x) u + d_hat             (27)
+    d_hat = -K_d(t, s_d) tanh(a s_d)         (28), sign corrected: erratum 1
+    K_d: Lemma 2 on sigma = s_d              (29), with K_a' = K_bar |s_d|: erratum 2
+
+With these signs s_d' = d_hat - d, which is Lemma 2's sigma' = mu + delta, so
+d_hat converges to the lumped disturbance d. The printed +K_d sgn(s_d) diverges.
+"""
+
+from __future__ import annotations
+
+import math
+
+from .barrier_gain import BarrierAdaptiveGain
+
+
+class DisturbanceObserver:
+    """Estimates the lumped disturbance d_i of one axis from x_n and the known f, g."""
+
+    __slots__ = ("a", "gain", "phi", "s_d", "d_hat", "_sd0")
+
+    def __init__(self, rate: float, omega: float, p: float, k0: float, a: float,
+                 s_d0: float = 0.0) -> None:
+        self.a = float(a)
+        self.gain = BarrierAdaptiveGain(rate, omega, p, k0)
+        self._sd0 = float(s_d0)
+        self.phi = 0.0
+        self.s_d = 0.0
+        self.d_hat = 0.0
+
+    def reset(self, x_n: float, s_d0: float | None = None) -> None:
+        """phi(0) = s_d(0) + x_n(0) (note 10); clears the adaptive gain."""
+        if s_d0 is not None:
+            self._sd0 = float(s_d0)
+        self.phi = self._sd0 + x_n
+        self.s_d = self._sd0
+        self.d_hat = 0.0
+        self.gain.reset()
+
+    def update(self, x_n: float, dt: float) -> float:
+        """Take this sample of x_n and return d_hat (26), (28), (29)."""
+        s_d = self.phi - x_n
+        self.s_d = s_d
+        k = self.gain.update(s_d, dt)
+        self.d_hat = -k * math.tanh(self.a * s_d)
+        return self.d_hat
+
+    def propagate(self, f: float, g: float, u: float, dt: float) -> None:
+        """Integrate (27) over the step with the input held."""
+        self.phi += dt * (f + g * u + self.d_hat)
