@@ -109,7 +109,7 @@ import math
 import random
 import re
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 __all__ = [
@@ -179,7 +179,6 @@ class FaultSpec:
     loss_bad: float = 1.0
     duplicate: float = 0.0
     reorder: float = 0.0
-    name: str = field(default="faults", compare=False)
 
     @classmethod
     def from_table(cls, table: Mapping[str, Any], index: int = 0) -> FaultSpec:
@@ -259,7 +258,6 @@ class FaultSpec:
             loss_bad=loss_bad,
             duplicate=duplicate,
             reorder=reorder,
-            name=where,
         )
 
     @staticmethod

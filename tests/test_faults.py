@@ -105,11 +105,13 @@ def _half_normal_moments(j: float) -> tuple[float, float, float]:
     ],
 )
 def test_jitter_distribution_mean_sd_min_and_shape(model, moments, cdf):
-    delays = delays_of([{"latency_ms": LATENCY_MS, "jitter_ms": JITTER_MS, "jitter": model}])
+    table = {"latency_ms": LATENCY_MS, "jitter_ms": JITTER_MS, "jitter": model}
+    delays = delays_of([table])
     latency, j = LATENCY_MS / 1e3, JITTER_MS / 1e3
     jitter = [d - latency for d in delays]
     mean, sd = mean_sd(jitter)
     true_mean, true_sd, mu4 = moments(j)
+    assert FaultSpec.from_table(table).jitter_mean_s == pytest.approx(true_mean)
 
     assert abs(mean - true_mean) < SIGMAS * true_sd / math.sqrt(N)
     sd_stderr = math.sqrt((mu4 - true_sd**4) / N) / (2 * true_sd)
