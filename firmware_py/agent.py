@@ -97,6 +97,8 @@ class AgentController:
         self.steps = 0
         self._fresh = True  # re-initialise observers at the next sense()
         self._faulted = False
+        self._holding = False
+        self.holds = 0
 
     def reset(self) -> None:
         """Clean state (e.g. after a restart): observers re-initialised, gains reset."""
@@ -146,6 +148,12 @@ class AgentController:
         """Neighbour slots + leader reference -> ``u`` (step phase 2)."""
         if self._faulted:
             return self.u
+        if self._holding:
+            # The law's integrators (u_s, int chi, h) describe the time before the
+            # hold; resume from a clean law, keeping the disturbance estimate.
+            for law in self.laws:
+                law.reset()
+            self._holding = False
         dt = self.dt
         for a in range(self.m):
             dob = self.dobs[a]
@@ -159,6 +167,39 @@ class AgentController:
                 dob.propagate(self._f[a], self._g[a], u, dt)
         self.steps += 1
         return self.u
+
+    def hold(self, t: float) -> list[float]:
+        """The safe output when the consensus input is stale (leader or all neighbours lost).
+
+        Brakes every derivative above position to zero with the law's own gains,
+        u = (-f - d_hat - sum_{k>=2} alpha_k x_k) / g, i.e. the agent comes to rest
+        where it is instead of chasing a stale reference. The disturbance observer
+        keeps running so the estimate is current when the input comes back.
+        """
+        if self._faulted:
+            return self.u
+        n, alpha, dt = self.n, self.params.alpha, self.dt
+        for a in range(self.m):
+            xa = self._xa[a]
+            brake = 0.0
+            for k in range(1, n):
+                brake += alpha[k] * xa[k]
+            u = (-self._f[a] - self.d_hat[a] - brake) / self._g[a]
+            if not math.isfinite(u):
+                self._fault()
+                return self.u
+            self.u[a] = u
+            if self.barrier:
+                self.dobs[a].propagate(self._f[a], self._g[a], u, dt)
+        if not self._holding:
+            self.holds += 1
+        self._holding = True
+        self.steps += 1
+        return self.u
+
+    @property
+    def holding(self) -> bool:
+        return self._holding
 
     def _fault(self) -> None:
         self.numeric_faults += 1

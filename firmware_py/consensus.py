@@ -16,7 +16,8 @@ The barrier law, (19)-(25) (and (43)-(48) with estimates in place of x):
     u_s' = -K_s(t, s) tanh(a s)                               (21), Lemma 2 gain (22)
     u   = [b y0^(n) + sum_j a_ij nu_j - D (d_hat + f) - chi + u_s] / (D g)   (19)
 
-with D = sum_j a_ij + b_i and nu_j = f_j + g_j u_j(t - tau) + d_hat_j, which each
+with D = sum_j a_ij + b_i over the neighbours the runtime passes this step
+(a neighbour lost past its timeout may be dropped, see bus.agent_node) and nu_j = f_j + g_j u_j(t - tau) + d_hat_j, which each
 neighbour publishes itself (Remark 5, note 7).
 
 The linear baseline (IMPLEMENTING.md, note 11) is the same feedback
@@ -169,11 +170,14 @@ class BarrierConsensusLaw:
         k_s = self.gain.update(s, dt) if self._started else self.gain.gain
         self.u_s -= dt * k_s * math.tanh(self._a * s)  # (21), smoothed sgn (note 4)
         nbr = 0.0
+        deg = self.b
         for slot in slots:
             if slot.valid:
                 nbr += slot.weight * slot.nu[self.axis]
+                deg += slot.weight
+        if deg <= 0.0:
+            deg = self.degree
         y0n = leader.y[self.axis * (n + 1) + n] if self.b > 0.0 else 0.0
-        deg = self.degree
         u = (self.b * y0n + nbr - deg * (d_hat + f) - chi + self.u_s) / (deg * g)  # (19)
         self.int_chi += dt * chi
         self.h_prev = h
@@ -215,10 +219,13 @@ class LinearConsensusLaw:
         for k in range(n):
             lin += alpha[k] * e[k]
         nbr = 0.0
+        deg = self.b
         for slot in slots:
             if slot.valid:
                 nbr += slot.weight * slot.nu[self.axis]
+                deg += slot.weight
+        if deg <= 0.0:
+            deg = self.degree
         y0n = leader.y[self.axis * (n + 1) + n] if self.b > 0.0 else 0.0
-        deg = self.degree
         self.u = (self.b * y0n + nbr - deg * f - lin) / (deg * g)
         return self.u

@@ -1,0 +1,249 @@
+"""One agent's runtime around the firmware: bus in, firmware step, bus out.
+
+The same object runs in the in-process simulator, in the Zenoh agent process and
+on a vehicle's companion computer, so the step is the same everywhere:
+
+    receive_*()        bytes from the bus -> fault channel -> neighbour / leader table
+    deliver(now)       what the fault channels release by ``now`` -> the tables
+    receive_meas()     the plant's (or the vehicle's) measurement -> controller.meas
+    sense(t, k)        firmware phase 1 -> the ``agent/i/state`` payload
+    act(t, k)          staleness policy -> firmware phase 2 -> the ``plant/i/cmd`` payload
+
+Staleness policy (``[staleness]`` in a scenario; every sample carries its stamp):
+
+* a neighbour whose sample is older than ``neighbour_timeout`` is *lost*. With
+  ``policy = "drop"`` (default) the edge is dropped from the law (the degree
+  D_i shrinks with it) while the agent still has another live neighbour or the
+  leader; ``"predict"`` keeps using its last sample, extrapolated by the delay
+  compensation at most ``predict_horizon`` seconds; ``"hold"`` holds the agent.
+  An agent left with no live neighbour and no leader holds.
+* the leader's reference older than ``leader_timeout`` makes an agent with
+  b_i > 0 hold (``AgentController.hold``: brake to rest) rather than chase it.
+* every transition is logged once and counted (``lost_events``,
+  ``hold_steps``), and visible in the health message and ``metrics.json``.
+An agent cannot see the whole graph, so "stays connected to the leader" is
+checked locally: it drops an edge only while it keeps some other input.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from firmware_py.agent import AgentController
+from firmware_py.signals import NeighbourSlot
+
+from .codec import Decoder, encode_cmd, encode_state
+from .faults import FaultPlan, LinkChannel
+from .messages import LEADER_ID
+from .neighbours import LeaderTable, NeighbourTable
+
+log = logging.getLogger("swarm.agent")
+
+POLICIES = ("drop", "predict", "hold")
+STALENESS_KEYS = {"neighbour_timeout", "leader_timeout", "policy", "predict_horizon",
+                  "measurement_timeout", "measurement_hold"}
+
+
+class StalenessPolicy:
+    def __init__(self, table: Mapping[str, Any] | None = None) -> None:
+        table = dict(table or {})
+        unknown = sorted(set(table) - STALENESS_KEYS)
+        if unknown:
+            raise ValueError(f"staleness: unknown key(s) {unknown}; known: {sorted(STALENESS_KEYS)}")
+        self.neighbour_timeout = _positive("staleness.neighbour_timeout",
+                                           table.get("neighbour_timeout", 0.25))
+        self.leader_timeout = _positive("staleness.leader_timeout", table.get("leader_timeout", 0.5))
+        self.predict_horizon = _positive("staleness.predict_horizon",
+                                         table.get("predict_horizon", 0.05))
+        self.measurement_timeout = _positive("staleness.measurement_timeout",
+                                             table.get("measurement_timeout", 0.1))
+        self.measurement_hold = _positive("staleness.measurement_hold",
+                                          table.get("measurement_hold", 0.5))
+        self.policy = table.get("policy", "drop")
+        if self.policy not in POLICIES:
+            raise ValueError(f"staleness.policy must be one of {POLICIES}, got {self.policy!r}")
+
+
+def _positive(name: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not v > 0 or not math.isfinite(v):
+        raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+    return float(v)
+
+
+class AgentNode:
+    """Bus-facing wrapper of one ``AgentController``; allocation-light, never raises on input."""
+
+    def __init__(
+        self,
+        controller: AgentController,
+        faults: FaultPlan | None = None,
+        staleness: StalenessPolicy | None = None,
+        offset: Sequence[float] | None = None,
+    ) -> None:
+        c = controller
+        self.controller = c
+        self.id = c.agent_id
+        self.n, self.m = c.n, c.m
+        neighbours = dict(zip(c.neighbour_ids, c.neighbour_weights, strict=True))
+        self.table = NeighbourTable(neighbours, c.n, c.m)
+        self.leader = LeaderTable(c.n, c.m)
+        self.hears_leader = c.b > 0.0
+        plan = faults if faults is not None else FaultPlan()
+        self.channels: dict[int, LinkChannel] = {j: plan.link(j, self.id) for j in neighbours}
+        self.leader_channel = plan.link(LEADER_ID, self.id)
+        self.policy = staleness or StalenessPolicy()
+        self.offset = [float(v) for v in offset] if offset is not None else [0.0] * c.m
+        if len(self.offset) != c.m:
+            raise ValueError(f"agent {self.id}: offset needs {c.m} values, got {len(self.offset)}")
+        self.meas_decoder = Decoder(c.n, c.m)
+        self.meas_stamp = -math.inf
+        self.meas_step = -1
+        self._active: list[NeighbourSlot] = []
+        self._lost = {j: False for j in neighbours}
+        self._leader_lost = False
+        self.seq_state = 0
+        self.seq_cmd = 0
+        self.lost_events = 0
+        self.hold_steps = 0
+        self.dropped_edges_steps = 0
+        self.meas_rejected = 0
+
+    # -- bus in ---------------------------------------------------------------------------
+    def receive_state(self, sender: int, payload: bytes, now: float) -> None:
+        ch = self.channels.get(sender)
+        if ch is None:
+            self.table.offer(payload, sender, now)  # counted as not_neighbour
+        elif ch.passthrough:
+            self.table.offer(payload, sender, now)
+        else:
+            ch.submit(now, payload)
+
+    def receive_ref(self, payload: bytes, now: float) -> None:
+        if self.leader_channel.passthrough:
+            self.leader.offer(payload, now)
+        else:
+            self.leader_channel.submit(now, payload)
+
+    def deliver(self, now: float) -> None:
+        """Move what the fault channels release by ``now`` into the tables."""
+        for j, ch in self.channels.items():
+            if ch.passthrough:
+                continue
+            for payload in ch.pop_due(now):
+                self.table.offer(payload, j, now)
+        ch = self.leader_channel
+        if not ch.passthrough:
+            for payload in ch.pop_due(now):
+                self.leader.offer(payload, now)
+
+    def receive_meas(self, payload: bytes, now: float) -> bool:
+        """The plant's measurement of this agent -> controller.meas (formation offset removed)."""
+        fields = self.meas_decoder.parse_meas(payload, self.id)
+        if fields is None:
+            self.meas_rejected += 1
+            return False
+        _seq, stamp, step, x = fields
+        if step <= self.meas_step and stamp <= self.meas_stamp:
+            self.meas_decoder.rejected["stale_seq"] = self.meas_decoder.rejected.get(
+                "stale_seq", 0) + 1
+            self.meas_rejected += 1
+            return False
+        self.set_measurement(x, stamp, step)
+        return True
+
+    def set_measurement(self, x: Sequence[float], stamp: float, step: int) -> None:
+        """Direct measurement input (MAVLink adapter, tests): position minus formation offset."""
+        meas, n = self.controller.meas, self.n
+        for k in range(len(meas)):
+            meas[k] = x[k]
+        for a in range(self.m):
+            meas[a * n] -= self.offset[a]
+        self.meas_stamp = stamp
+        self.meas_step = step
+
+    # -- firmware -------------------------------------------------------------------------
+    def sense(self, t: float, step: int) -> bytes:
+        c = self.controller
+        c.sense(t)
+        self.seq_state += 1
+        return encode_state(self.id, self.seq_state, t, step, c.state, c.nu)
+
+    def act(self, t: float, step: int) -> bytes:
+        u = self.step_law(t)
+        self.seq_cmd += 1
+        return encode_cmd(self.id, self.seq_cmd, t, step, u)
+
+    def step_law(self, t: float) -> list[float]:
+        """Apply the staleness policy and run phase 2; returns the controller's u buffer."""
+        c, pol = self.controller, self.policy
+        active = self._active
+        active.clear()
+        any_lost = False
+        for slot in self.table.slots:
+            if not slot.valid:
+                continue
+            age = t - slot.stamp
+            lost = age > pol.neighbour_timeout
+            if lost != self._lost[slot.agent_id]:
+                self._lost[slot.agent_id] = lost
+                if lost:
+                    self.lost_events += 1
+                    log.warning("agent %d: neighbour %d lost (sample %.3f s old, timeout %.3f s), "
+                                "policy %s", self.id, slot.agent_id, age, pol.neighbour_timeout,
+                                pol.policy)
+                else:
+                    log.info("agent %d: neighbour %d back", self.id, slot.agent_id)
+            if lost:
+                any_lost = True
+                if pol.policy == "predict" and age <= pol.neighbour_timeout + pol.predict_horizon:
+                    active.append(slot)
+                continue
+            active.append(slot)
+        leader_ok = True
+        if self.hears_leader:
+            lslot = self.leader.slot
+            leader_ok = lslot.valid and (t - lslot.stamp) <= pol.leader_timeout
+            if lslot.valid and leader_ok == self._leader_lost:
+                self._leader_lost = not leader_ok
+                if not leader_ok:
+                    self.lost_events += 1
+                    log.warning("agent %d: leader reference lost (%.3f s old, timeout %.3f s): "
+                                "holding", self.id, t - lslot.stamp, pol.leader_timeout)
+                else:
+                    log.info("agent %d: leader reference back", self.id)
+        if any_lost:
+            self.dropped_edges_steps += 1
+        hold = (
+            (self.hears_leader and not leader_ok)
+            or (not self.hears_leader and not active)
+            or (any_lost and pol.policy == "hold")
+        )
+        if hold:
+            self.hold_steps += 1
+            return c.hold(t)
+        return c.act(t, active, self.leader.slot)
+
+    # -- visibility -----------------------------------------------------------------------
+    def counters(self) -> dict[str, int | float]:
+        rejected = {f"rejected_{k}": v for k, v in self.table.rejected.items() if v}
+        for k, v in self.leader.rejected.items():
+            if v:
+                rejected[f"rejected_leader_{k}"] = v
+        for k, v in self.meas_decoder.rejected.items():
+            if v:
+                rejected[f"rejected_meas_{k}"] = v
+        return {
+            "rejected_messages": self.rejected_total(),
+            "numeric_faults": self.controller.numeric_faults,
+            "lost_events": self.lost_events,
+            "hold_steps": self.hold_steps,
+            "dropped_edge_steps": self.dropped_edges_steps,
+            **rejected,
+        }
+
+    def rejected_total(self) -> int:
+        return (sum(self.table.rejected.values()) + sum(self.leader.rejected.values())
+                + sum(self.meas_decoder.rejected.values()))

@@ -1,0 +1,177 @@
+"""The in-process simulator: plant, leader and every agent in one process, in lockstep.
+
+It runs the agents through exactly the path the Zenoh processes use
+(``bus.agent_node.AgentNode``: msgpack codec, fault channels, neighbour and
+leader tables), with an in-memory hand-over instead of Zenoh. One step k:
+
+  1. the leader publishes y0(t_k) and its derivatives; the plant publishes each
+     agent's measurement x_i(t_k);
+  2. phase 1: every agent senses and publishes its state (t_k, x_hat_i, nu_i);
+     the states go through the fault channels into the neighbour tables;
+  3. phase 2: every agent acts on its table (a neighbour's nu_j holds u_j of step
+     k-1: Remark 5) and publishes its command;
+  4. the plant integrates every agent from t_k to t_{k+1} with RK4, input held.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from bus.agent_node import AgentNode, StalenessPolicy
+from bus.codec import Decoder, encode_meas, encode_ref
+from bus.faults import FaultPlan
+
+from .metrics import DIVERGENCE_BOUND, compute_metrics
+from .plant import Plant
+from .scenario import Scenario
+
+
+@dataclass
+class Trace:
+    """Everything a report needs, sampled at t_k = k dt for k = 0..steps."""
+
+    ids: list[int]
+    t: np.ndarray
+    x: np.ndarray  # (T, N, m*n) true states
+    x_hat: np.ndarray  # (T, N, m*n) what each agent published
+    y0: np.ndarray  # (T, m*(n+1)) leader reference and derivatives
+    u: np.ndarray  # (T, N, m) input applied over [t_k, t_k+1)
+    d: np.ndarray  # (T, N, m) true lumped disturbance
+    d_hat: np.ndarray  # (T, N, m) disturbance estimate
+    n: int = 1
+    m: int = 1
+    steps_done: int = 0
+
+    def outputs(self) -> tuple[np.ndarray, np.ndarray]:
+        """True outputs y (T, N, m) and leader y0 (T, m)."""
+        y = self.x[:, :, :: self.n]
+        y0 = self.y0[:, :: self.n + 1]
+        return y, y0
+
+    def save(self, path: str) -> None:
+        np.savez_compressed(path, ids=np.array(self.ids), t=self.t, x=self.x, x_hat=self.x_hat,
+                            y0=self.y0, u=self.u, d=self.d, d_hat=self.d_hat,
+                            n=self.n, m=self.m, steps_done=self.steps_done)
+
+    @classmethod
+    def load(cls, path: str) -> Trace:
+        z = np.load(path)
+        return cls(ids=[int(i) for i in z["ids"]], t=z["t"], x=z["x"], x_hat=z["x_hat"],
+                   y0=z["y0"], u=z["u"], d=z["d"], d_hat=z["d_hat"], n=int(z["n"]),
+                   m=int(z["m"]), steps_done=int(z["steps_done"]))
+
+
+@dataclass
+class SimResult:
+    metrics: dict[str, Any]
+    trace: Trace
+    nodes: dict[int, AgentNode] = field(default_factory=dict)
+    wall_s: float = 0.0
+
+
+class InProcessSimulator:
+    def __init__(self, scenario: Scenario, faults: FaultPlan | None = None) -> None:
+        self.sc = sc = scenario
+        self.faults = faults if faults is not None else FaultPlan.from_config(sc.faults, 0)
+        policy = StalenessPolicy(sc.staleness)
+        self.ids = sc.agent_ids
+        self.nodes = {
+            i: AgentNode(sc.make_agent(i), self.faults, policy, sc.agent_spec(i).extra.get("offset"))
+            for i in self.ids
+        }
+        self.plant = Plant([sc.models[i] for i in self.ids], [sc.agent_spec(i).x0 for i in self.ids])
+        self.leader = sc.leader()
+        self.cmd_decoder = Decoder(sc.n, sc.m)
+        self.neighbours = {i: list(sc.neighbours(i)) for i in self.ids}
+        self.listeners = {i: [j for j in self.ids if i in self.neighbours[j]] for i in self.ids}
+
+    def run(self, progress: Callable[[int, int], None] | None = None) -> SimResult:
+        sc, ids, nodes, plant = self.sc, self.ids, self.nodes, self.plant
+        n, m, dt, steps = sc.n, sc.m, sc.dt, sc.steps
+        N = len(ids)
+        tr = Trace(ids=list(ids), t=np.arange(steps + 1) * dt,
+                   x=np.full((steps + 1, N, m * n), np.nan), x_hat=np.full((steps + 1, N, m * n), np.nan),
+                   y0=np.zeros((steps + 1, m * (n + 1))), u=np.zeros((steps + 1, N, m)),
+                   d=np.zeros((steps + 1, N, m)), d_hat=np.zeros((steps + 1, N, m)), n=n, m=m)
+        ref = [0.0] * (m * (n + 1))
+        u_applied = [[0.0] * m for _ in ids]
+        diverged = False
+        wall0 = time.perf_counter()
+        report_every = max(1, steps // 100)
+        for k in range(steps + 1):
+            t = k * dt
+            self.leader.derivatives(t, ref)
+            tr.y0[k] = ref
+            for q, i in enumerate(ids):
+                tr.x[k, q] = plant.x[q]
+            if k == steps:
+                break
+            ref_payload = encode_ref(k + 1, t, k, ref)
+            for q, i in enumerate(ids):
+                node = nodes[i]
+                node.receive_ref(ref_payload, t)
+                node.receive_meas(encode_meas(i, k + 1, t, k, plant.x[q]), t)
+            # Phase 1: every agent publishes before any agent acts.
+            for i in ids:
+                payload = nodes[i].sense(t, k)
+                for j in self.listeners[i]:
+                    nodes[j].receive_state(i, payload, t)
+            for i in ids:
+                nodes[i].deliver(t)
+            # Phase 2.
+            for q, i in enumerate(ids):
+                node = nodes[i]
+                cmd = node.act(t, k)
+                fields = self.cmd_decoder.parse_cmd(cmd, i)
+                if fields is None:  # a non-finite u never reaches the plant
+                    u_applied[q][:] = [0.0] * m
+                else:
+                    u_applied[q][:] = fields[3]
+                c = node.controller
+                tr.x_hat[k, q] = c.state
+                tr.u[k, q] = u_applied[q]
+                tr.d_hat[k, q] = c.d_hat
+                model = sc.models[i]
+                for a in range(m):
+                    xa = plant.x[q][a * n:(a + 1) * n]
+                    tr.d[k, q, a] = model.d(xa, t) if m == 1 else model.d(xa, t, a)
+            try:
+                plant.step(t, u_applied, dt)
+            except (OverflowError, ValueError, ZeroDivisionError):
+                diverged = True
+            if diverged or not all(
+                math.isfinite(v) and abs(v) < DIVERGENCE_BOUND for x in plant.x for v in x
+            ):
+                diverged = True
+                tr.steps_done = k + 1
+                break
+            if progress is not None and k % report_every == 0:
+                progress(k, steps)
+        else:  # pragma: no cover - loop always breaks at k == steps
+            pass
+        if not diverged:
+            tr.steps_done = steps
+        wall = time.perf_counter() - wall0
+        y, y0 = tr.outputs()
+        if sc.agents and any(a.extra.get("offset") for a in sc.agents):
+            off = np.array([nodes[i].offset for i in ids])
+            y = y - off[None, :, :]
+        metrics = compute_metrics(
+            scenario=sc.name, mode="inproc", ids=ids, t=tr.t, y=y, y0=y0, u=tr.u,
+            edges=sc.edges, b=sc.b, window=sc.rms_window, steps=tr.steps_done, diverged=diverged,
+            extra={
+                "dt": dt,
+                "wall_s": wall,
+                "realtime_factor": (tr.steps_done * dt) / wall if wall > 0 else None,
+                "per_agent": {str(i): nodes[i].counters() for i in ids},
+                "rejected_messages": [nodes[i].rejected_total() for i in ids],
+                "faults": self.faults.counters() if self.faults else {},
+            },
+        )
+        return SimResult(metrics=metrics, trace=tr, nodes=nodes, wall_s=wall)
