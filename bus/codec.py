@@ -404,3 +404,30 @@ class Decoder:
 
     def total_rejected(self) -> int:
         return sum(self.rejected.values())
+
+
+def bench(n: int = 3, m: int = 3, iterations: int = 20000) -> dict[str, float]:
+    """Per-message cost in microseconds of the state hot path (for ``swarm bench``)."""
+    import time
+
+    from firmware_py.signals import NeighbourSlot
+
+    decoder = Decoder(n, m)
+    slot = NeighbourSlot(2, 1.0, n, m)
+    x = [0.1 * i for i in range(n * m)]
+    nu = [0.2 * i for i in range(m)]
+    payload = encode_state(2, 1, 0.5, 1, x, nu)
+    clock = time.perf_counter
+
+    def per_call_us(fn: Any) -> float:
+        start = clock()
+        for _ in range(iterations):
+            fn()
+        return (clock() - start) / iterations * 1e6
+
+    return {
+        "payload_bytes": float(len(payload)),
+        "encode_state_us": per_call_us(lambda: encode_state(2, 1, 0.5, 1, x, nu)),
+        "decode_state_into_us": per_call_us(lambda: decoder.decode_state_into(payload, 2, slot)),
+        "decode_state_us": per_call_us(lambda: decoder.decode_state(payload, 2)),
+    }
