@@ -37,7 +37,7 @@ from firmware_py.signals import NeighbourSlot
 
 from .codec import Decoder, encode_cmd, encode_state
 from .faults import FaultPlan, LinkChannel
-from .messages import LEADER_ID
+from .messages import LEADER_ID, SeqCounter
 from .neighbours import LeaderTable, NeighbourTable
 
 log = logging.getLogger("swarm.agent")
@@ -104,12 +104,14 @@ class AgentNode:
         self._active: list[NeighbourSlot] = []
         self._lost = {j: False for j in neighbours}
         self._leader_lost = False
-        self.seq_state = 0
-        self.seq_cmd = 0
+        # Seqs start at the wall clock (us), so a restarted agent is heard again.
+        self._seq_state = SeqCounter()
+        self._seq_cmd = SeqCounter()
         self.lost_events = 0
         self.hold_steps = 0
         self.dropped_edges_steps = 0
         self.meas_rejected = 0
+        self.meas_stale = 0
 
     # -- bus in ---------------------------------------------------------------------------
     def receive_state(self, sender: int, payload: bytes, now: float) -> None:
@@ -147,8 +149,7 @@ class AgentNode:
             return False
         _seq, stamp, step, x = fields
         if step <= self.meas_step and stamp <= self.meas_stamp:
-            self.meas_decoder.rejected["stale_seq"] = self.meas_decoder.rejected.get(
-                "stale_seq", 0) + 1
+            self.meas_stale += 1
             self.meas_rejected += 1
             return False
         self.set_measurement(x, stamp, step)
@@ -168,16 +169,22 @@ class AgentNode:
     def sense(self, t: float, step: int) -> bytes:
         c = self.controller
         c.sense(t)
-        self.seq_state += 1
-        return encode_state(self.id, self.seq_state, t, step, c.state, c.nu)
+        return encode_state(self.id, self._seq_state.next(), t, step, c.state, c.nu)
 
     def act(self, t: float, step: int) -> bytes:
         u = self.step_law(t)
-        self.seq_cmd += 1
-        return encode_cmd(self.id, self.seq_cmd, t, step, u)
+        return encode_cmd(self.id, self._seq_cmd.next(), t, step, u)
 
     def step_law(self, t: float) -> list[float]:
-        """Apply the staleness policy and run phase 2; returns the controller's u buffer."""
+        """Apply the staleness policy and run phase 2; returns the controller's u buffer.
+
+        Holds both tables' locks for the step, so Zenoh callbacks never write a
+        slot while the law reads it (uncontended: ~0.1 us each).
+        """
+        with self.table.lock, self.leader.lock:
+            return self._step_law(t)
+
+    def _step_law(self, t: float) -> list[float]:
         c, pol = self.controller, self.policy
         active = self._active
         active.clear()
@@ -235,6 +242,8 @@ class AgentNode:
         for k, v in self.meas_decoder.rejected.items():
             if v:
                 rejected[f"rejected_meas_{k}"] = v
+        if self.meas_stale:
+            rejected["rejected_meas_stale"] = self.meas_stale
         return {
             "rejected_messages": self.rejected_total(),
             "numeric_faults": self.controller.numeric_faults,
@@ -246,4 +255,4 @@ class AgentNode:
 
     def rejected_total(self) -> int:
         return (sum(self.table.rejected.values()) + sum(self.leader.rejected.values())
-                + sum(self.meas_decoder.rejected.values()))
+                + sum(self.meas_decoder.rejected.values()) + self.meas_stale)

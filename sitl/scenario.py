@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -21,6 +22,7 @@ from firmware_py.params import ControllerParams, ObserverParams, ParameterError
 
 from .leader import LeaderReference
 
+_BARE_WORD = re.compile(r"[A-Za-z_][A-Za-z0-9_\-]*")
 TOP_KEYS = {"name", "description", "sim", "leader", "graph", "controller", "observer", "agents",
             "faults", "bus", "staleness", "vehicles", "formation"}
 SIM_KEYS = {"dt", "duration", "rms_window", "measurement"}
@@ -148,9 +150,13 @@ def parse_set(expr: str) -> tuple[list[str | int], Any]:
     key = key.strip()
     if not key or any(not part for part in key.split(".")):
         raise ScenarioError(f"--set {expr!r}: empty key")
+    value = value.strip()
     try:
-        parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+        parsed = tomllib.loads(f"v = {value}")["v"]
     except tomllib.TOMLDecodeError as exc:
+        if _BARE_WORD.fullmatch(value):
+            # --set controller.law=linear: a bare word is the string it spells.
+            return [int(p) if p.isdigit() else p for p in key.split(".")], value
         raise ScenarioError(
             f"--set {expr!r}: {value!r} is not a TOML value ({exc}); strings need quotes, "
             f"e.g. --set '{key}=\"{value}\"'"

@@ -1,2 +1,51 @@
-def main() -> int:
-    return 0
+"""The ``swarm`` command: launch, record, report, sweep and benchmark a consensus swarm."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+# Subcommand modules; each has add_parser(subparsers) and sets args.func.
+COMMANDS = ("sim", "run", "plant", "leader", "agent", "record", "report", "sweep", "bench",
+            "certs", "demo", "vehicle")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="swarm", description=__doc__)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(f"tools.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"tools.{name}":
+                continue  # not built yet
+            raise
+        module.add_parser(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from sitl.scenario import ScenarioError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except ScenarioError as exc:
+        print(f"swarm: error: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        print(f"swarm: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("swarm: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

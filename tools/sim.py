@@ -1,0 +1,53 @@
+"""``swarm sim SCENARIO --out DIR``: the in-process lockstep simulator."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+
+from sitl.simulator import InProcessSimulator
+
+from .common import (Progress, add_fault_args, add_scenario_args, fault_plan, load_scenario,
+                     metrics_table, out_dir, write_json)
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sim", help="run a scenario in-process (plant, leader, agents, one process)",
+                       description=__doc__)
+    add_scenario_args(p)
+    add_fault_args(p)
+    p.add_argument("--out", default=None, help="folder for metrics.json and trace.npz")
+    p.add_argument("--json", action="store_true", help="print metrics.json instead of the table")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.set_defaults(func=run)
+
+
+def simulate(args: argparse.Namespace, quiet: bool = False) -> tuple[dict, object]:
+    sc = load_scenario(args)
+    plan = fault_plan(sc, args)
+    sim = InProcessSimulator(sc, plan)
+    progress = None if quiet else Progress(f"sim {sc.name}")
+    result = sim.run(progress=progress)
+    if progress is not None:
+        progress(1, 1)
+        progress.done()
+    result.metrics["overrides"] = list(args.overrides)
+    result.metrics["seed"] = getattr(args, "seed", 0)
+    return result.metrics, result
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
+    metrics, result = simulate(args, quiet=args.quiet or args.json)
+    if args.out:
+        d = out_dir(args.out)
+        write_json(d / "metrics.json", metrics)
+        result.trace.save(str(d / "trace.npz"))
+    if args.json:
+        print(json.dumps(metrics, indent=2))
+    else:
+        print(metrics_table(metrics))
+        if args.out:
+            print(f"wrote {args.out}/metrics.json and {args.out}/trace.npz")
+    return 0
