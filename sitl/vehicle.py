@@ -116,6 +116,10 @@ _DEFAULT_INTERVALS: dict[int, float | None] = {
 }
 _REQUESTABLE = set(_DEFAULT_INTERVALS) | {mavlink.MAVLINK_MSG_ID_HOME_POSITION}
 
+# Modes the sim can fly; others are refused like an unsupported mode.
+_SIM_PX4_MODES = frozenset({"MANUAL", "POSCTL", "AUTO.LOITER", "AUTO.LAND", "OFFBOARD"})
+_SIM_ARDUPILOT_MODES = frozenset({"STABILIZE", "GUIDED", "LOITER", "LAND", "BRAKE"})
+
 _POS_BITS = 0b111
 _VEL_BITS = 0b111 << 3
 _ACC_BITS = 0b111 << 6
@@ -492,8 +496,7 @@ class VehicleSim:
     def _request_mode(self, name: str) -> int:
         px4 = self.autopilot == "px4"
         bad = mavlink.MAV_RESULT_TEMPORARILY_REJECTED if px4 else mavlink.MAV_RESULT_FAILED
-        table = PX4_MODES if px4 else ARDUPILOT_MODES
-        if name not in table or name in ("AUTO.RTL", "RTL", "AUTO.TAKEOFF"):
+        if name not in (_SIM_PX4_MODES if px4 else _SIM_ARDUPILOT_MODES):
             self._text(mavlink.MAV_SEVERITY_WARNING, f"mode not supported by the sim: {name}")
             return mavlink.MAV_RESULT_DENIED if px4 else mavlink.MAV_RESULT_FAILED
         needs_position = name not in ("MANUAL", "STABILIZE", "AUTO.LAND", "LAND")
@@ -572,6 +575,7 @@ class VehicleSim:
         client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self._tcp_client = client
         self.counters["tcp_clients"] += 1
+        self._heartbeat()  # greet at once rather than up to 1 s later
 
     def _read_tcp(self) -> None:
         try:
@@ -659,11 +663,15 @@ class VehicleSim:
             msg_id = int(msg.param1)
             if msg_id not in _REQUESTABLE:
                 result = mavlink.MAV_RESULT_DENIED
-            elif msg_id in (
-                mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
-                mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
-                mavlink.MAVLINK_MSG_ID_HOME_POSITION,
-            ) and not self._ready():
+            elif (
+                msg_id
+                in (
+                    mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+                    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                    mavlink.MAVLINK_MSG_ID_HOME_POSITION,
+                )
+                and not self._ready()
+            ):
                 result = (
                     mavlink.MAV_RESULT_TEMPORARILY_REJECTED
                     if self.autopilot == "px4"
