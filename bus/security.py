@@ -10,7 +10,7 @@ Each link is TLS 1.3 with both ends presenting a certificate from the swarm CA
 
 * ingress ``put``: the keys the process publishes;
 * ingress ``declare_subscriber`` and egress ``put``: the keys it may read;
-* ingress ``liveliness_token``: its own ``<ns>/alive/<role>[/<id>]`` token;
+* ingress ``liveliness_token``: its own ``<ns>/alive/<role>/<id>`` token;
 * egress ``declare_subscriber`` on ``<ns>/**`` (a publisher learns it has subscribers,
   Zenoh's write-side filtering) and liveliness watching of ``<ns>/alive/**`` for all.
 
@@ -26,8 +26,11 @@ from pathlib import Path
 
 import zenoh
 
+from bus import keys
+from bus.messages import ROLES as PROCESS_ROLES
+
 HUB_ROLE = "router"
-ROLES = ("agent", "plant", "leader", "recorder", HUB_ROLE)
+ROLES = (*PROCESS_ROLES, HUB_ROLE)
 CA_FILE = "ca.pem"
 
 
@@ -52,69 +55,75 @@ def process_name(role: str, agent_id: int | None = None) -> str:
 
 
 def liveliness_key(ns: str, role: str, agent_id: int | None = None) -> str:
-    """The liveliness token of a process: "swarm/alive/agent/3", "swarm/alive/plant"."""
+    """The liveliness key expression a process may declare its token on.
+
+    ``ns/alive/agent/<id>`` for an agent (``bus.keys.liveliness``); ``ns/alive/<role>/*``
+    for the other roles, one process each, whatever id they use.
+    """
     if role == "agent":
         process_name(role, agent_id)  # validates the id
-        return f"{ns}/alive/agent/{agent_id}"
+        return keys.liveliness(ns, role, agent_id)
     process_name(role)
-    return f"{ns}/alive/{role}"
+    return f"{keys.validate_ns(ns)}/alive/{role}/*"
 
 
 def health_key(ns: str, role: str, agent_id: int | None = None) -> str:
     """Where a process publishes its health: "swarm/agent/3/health", "swarm/plant/health"."""
     if role == "agent":
-        process_name(role, agent_id)
-        return f"{ns}/agent/{agent_id}/health"
+        return keys.agent_health(ns, agent_id)
     process_name(role)
-    return f"{ns}/{role}/health"
+    return f"{keys.validate_ns(ns)}/{role}/health"
 
 
 def grants(ns: str, role: str, agent_id: int | None = None) -> Grants:
     """What a process of ``role`` may publish and subscribe to under namespace ``ns``."""
+    ns = keys.validate_ns(ns)
     token = liveliness_key(ns, role, agent_id)
     health = health_key(ns, role, agent_id)
     if role == "agent":
         return Grants(
-            puts=(f"{ns}/agent/{agent_id}/**", f"{ns}/plant/{agent_id}/cmd"),
-            subs=(f"{ns}/agent/*/state", f"{ns}/leader/ref", f"{ns}/plant/{agent_id}/meas"),
+            puts=(f"{ns}/agent/{agent_id}/**", keys.plant_cmd(ns, agent_id)),
+            subs=(keys.all_agent_states(ns), keys.leader_ref(ns), keys.plant_meas(ns, agent_id)),
             token=token,
         )
     if role == "plant":
-        return Grants(puts=(f"{ns}/plant/*/meas", health), subs=(f"{ns}/plant/*/cmd",), token=token)
+        return Grants(
+            puts=(keys.all_plant_meas(ns), health), subs=(keys.all_plant_cmds(ns),), token=token
+        )
     if role == "leader":
-        return Grants(puts=(f"{ns}/leader/ref", health), subs=(), token=token)
+        return Grants(puts=(keys.leader_ref(ns), health), subs=(), token=token)
     if role == "recorder":
-        return Grants(puts=(health,), subs=(f"{ns}/**",), token=token)
+        return Grants(puts=(health,), subs=(keys.everything(ns),), token=token)
     if role == HUB_ROLE:
         # The hub's own session is local to the router and not filtered by its ACL.
         return Grants(puts=(), subs=(), token=token)
     raise ValueError(f"unknown role {role!r}; expected one of {ROLES}")
 
 
-def _rule(rule_id: str, flows: list[str], messages: list[str], keys: tuple[str, ...]) -> dict:
+def _rule(rule_id: str, flows: list[str], messages: list[str], key_exprs: tuple[str, ...]) -> dict:
     return {
         "id": rule_id,
         "permission": "allow",
         "flows": flows,
         "messages": messages,
-        "key_exprs": list(keys),
+        "key_exprs": list(key_exprs),
     }
 
 
-def access_control(ns: str, all_agent_ids: list[int], extra_roles: tuple[str, ...] = ()) -> dict:
+def access_control(ns: str, all_agent_ids: list[int]) -> dict:
     """The hub's ``access_control`` section: default deny, one subject per process."""
     processes: list[tuple[str, int | None]] = [("agent", i) for i in sorted(set(all_agent_ids))]
-    processes += [(r, None) for r in ("plant", "leader", "recorder", *extra_roles)]
+    processes += [(r, None) for r in PROCESS_ROLES if r != "agent"]
     rules: list[dict] = [
         # Anyone may watch who is alive, and learn that a key it publishes has readers.
         _rule(
             "alive-watch-in",
             ["ingress"],
             ["declare_liveliness_subscriber", "liveliness_query"],
-            (f"{ns}/alive/**",),
+            (keys.all_liveliness(ns),),
         ),
-        _rule("alive-watch-out", ["egress"], ["liveliness_token"], (f"{ns}/alive/**",)),
-        _rule("matching-out", ["egress"], ["declare_subscriber"], (f"{ns}/**",)),
+        _rule("alive-watch-out", ["egress"], ["liveliness_token"], (keys.all_liveliness(ns),)),
+        _rule("matching-out", ["egress"], ["declare_subscriber"], (keys.everything(ns),)),
     ]
     subjects: list[dict] = []
     policies: list[dict] = []
@@ -166,10 +175,17 @@ def secure_config_entries(
     = the same on the others. Raises ValueError / FileNotFoundError on a bad setup.
     """
     certs_dir = Path(certs_dir)
+    keys.validate_ns(ns)
     if role not in ROLES:
         raise ValueError(f"unknown role {role!r}; expected one of {ROLES}")
     if role == "agent" and agent_id not in all_agent_ids:
         raise ValueError(f"agent id {agent_id} is not in the swarm's agents {all_agent_ids}")
+    expected = process_name(role, agent_id)
+    if name != expected:
+        # The hub's rules know each process by this name: any other name would be denied.
+        raise ValueError(
+            f"process {role} {agent_id} must use certificate {expected!r}, not {name!r}"
+        )
     ca, cert, key = certs_dir / CA_FILE, certs_dir / f"{name}.pem", certs_dir / f"{name}.key"
     for path in (ca, cert, key):
         if not path.is_file():
@@ -203,6 +219,14 @@ def apply_entries(config: zenoh.Config, entries: dict[str, object]) -> zenoh.Con
     for key, value in entries.items():
         config.insert_json5(key, json.dumps(value))
     return config
+
+
+def link_identities(session: zenoh.Session) -> list[str | None]:
+    """Certificate common names of the remote ends of ``session``'s links (None: no mTLS).
+
+    On the hub: which processes are connected; on a client: should be ["router"].
+    """
+    return [link.auth_identifier for link in session.info.links()]
 
 
 def _is_loopback(host: str) -> bool:
