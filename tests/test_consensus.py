@@ -1,0 +1,359 @@
+"""Consensus errors (15)/(45), the barrier law (19)-(25) and the linear baseline."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from firmware_py.consensus import (
+    BarrierConsensusLaw,
+    ConsensusErrors,
+    LinearConsensusLaw,
+    sig,
+)
+from firmware_py.params import ControllerParams
+from firmware_py.signals import LeaderSlot, NeighbourSlot
+from sitl.models import paper_agent
+
+N = 3
+DT = 1e-3
+TABLE1 = {"alpha": [40.0, 30.0, 15.0], "beta_n": 0.5}
+
+
+def params(**changes) -> ControllerParams:
+    table = dict(TABLE1)
+    table.update(changes)
+    return ControllerParams.from_mapping(N, table)
+
+
+def neighbour(agent_id: int, weight: float, x, nu: float, stamp: float = 0.0) -> NeighbourSlot:
+    slot = NeighbourSlot(agent_id, weight, len(x))
+    slot.x[:] = x
+    slot.nu[0] = nu
+    slot.stamp = stamp
+    slot.valid = True
+    return slot
+
+
+def leader(y, stamp: float = 0.0) -> LeaderSlot:
+    slot = LeaderSlot(len(y) - 1)
+    slot.y[:] = y
+    slot.stamp = stamp
+    slot.valid = True
+    return slot
+
+
+def errors_at(errors: ConsensusErrors, x, slots, ld: LeaderSlot, now: float) -> list[float]:
+    """One call of the errors; the agent's own nu only matters to the "relative" mode."""
+    return errors.update(x, 0.0, slots, ld, now)
+
+
+def law_step(law, now, x, f, g, d_hat, s_d, slots, ld) -> float:
+    return law.update(now, x, f, g, d_hat, s_d, 0.0, slots, ld)
+
+
+# --- (15): the consensus errors by hand --------------------------------------------------------
+
+
+def test_consensus_errors_by_hand_on_a_small_graph():
+    # Agent i: neighbours j=2 (a=1) and j=5 (a=2), leader link b=1.5.
+    x = [1.0, 2.0, 3.0]
+    s2 = neighbour(2, 1.0, [0.5, 1.0, 1.0], nu=0.0)
+    s5 = neighbour(5, 2.0, [2.0, 0.0, -1.0], nu=0.0)
+    ld = leader([0.2, 0.3, 0.4, 0.5])
+    errors = ConsensusErrors(N, b=1.5, degree=4.5, compensation="none")
+    e = errors_at(errors, x, [s2, s5], ld, now=0.0)
+    want = [
+        1 * (1.0 - 0.5) + 2 * (1.0 - 2.0) + 1.5 * (1.0 - 0.2),  # e
+        1 * (2.0 - 1.0) + 2 * (2.0 - 0.0) + 1.5 * (2.0 - 0.3),  # e'
+        1 * (3.0 - 1.0) + 2 * (3.0 + 1.0) + 1.5 * (3.0 - 0.4),  # e''
+    ]
+    assert e == pytest.approx(want, rel=1e-15)
+    assert e is errors.e  # the preallocated buffer
+
+
+def test_invalid_slots_and_b_zero_leave_their_terms_out():
+    x = [1.0, 0.0, 0.0]
+    never = NeighbourSlot(3, 1.0, N)  # never filled
+    s2 = neighbour(2, 1.0, [0.25, 0.0, 0.0], nu=0.0)
+    ld = leader([100.0, 0.0, 0.0, 0.0])
+    e = errors_at(
+        ConsensusErrors(N, b=0.0, degree=2.0, compensation="none"), x, [s2, never], ld, now=0.0
+    )
+    assert e == [0.75, 0.0, 0.0]
+
+
+def test_consensus_errors_read_their_own_axis():
+    # m = 2, n = 2: x = [x_a0, x_a0', x_a1, x_a1'].
+    slot = NeighbourSlot(2, 1.0, 2, m=2)
+    slot.x[:] = [1.0, 2.0, 10.0, 20.0]
+    slot.nu[:] = [0.0, 0.0]
+    slot.valid = True
+    slot.stamp = 0.0
+    ld = LeaderSlot(2, m=2)
+    ld.y[:] = [0.0, 0.0, 0.0, 5.0, 6.0, 0.0]
+    ld.valid = True
+    ld.stamp = 0.0
+    e1 = errors_at(
+        ConsensusErrors(2, b=1.0, degree=2.0, axis=1, compensation="none"),
+        [11.0, 21.0],
+        [slot],
+        ld,
+        0.0,
+    )
+    assert e1 == [(11.0 - 10.0) + (11.0 - 5.0), (21.0 - 20.0) + (21.0 - 6.0)]
+
+
+# --- sig -----------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("v", "beta", "want"),
+    [
+        (8.0, 1 / 3, 2.0),
+        (-8.0, 1 / 3, -2.0),
+        (0.0, 0.25, 0.0),
+        (16.0, 0.25, 2.0),
+        (-0.25, 0.5, -0.5),
+        (-3.0, 1.0, -3.0),
+    ],
+)
+def test_sig_is_sgn_times_abs_power(v, beta, want):
+    assert sig(v, beta) == pytest.approx(want, rel=1e-15)
+
+
+@given(st.floats(-1e6, 1e6), st.floats(0.05, 1.0))
+def test_sig_is_odd_monotone_and_real(v, beta):
+    s = sig(v, beta)
+    assert isinstance(s, float) and math.isfinite(s)
+    assert sig(-v, beta) == -s
+    assert abs(s) == pytest.approx(abs(v) ** beta, rel=1e-12)
+    assert math.copysign(1.0, s) == math.copysign(1.0, v) or v == 0.0
+
+
+# --- the laws feedback-linearise --------------------------------------------------------------
+
+state = st.lists(st.floats(-2.0, 2.0), min_size=N, max_size=N)
+small = st.floats(-3.0, 3.0)
+
+
+def en_of(law, model, x, u, slots, ld) -> float:
+    """e^(n) of (59) with d = 0 and each neighbour's nu_j its true x_{j,n}'."""
+    xn_dot = model.f(x) + model.g(x) * u
+    b = law.b
+    return sum(s.weight * (xn_dot - s.nu[0]) for s in slots) + b * (xn_dot - ld.y[N])
+
+
+@settings(max_examples=150)
+@given(
+    state,
+    state,
+    state,
+    st.lists(small, min_size=N + 1, max_size=N + 1),
+    small,
+    small,
+    st.sampled_from([1, 2, 3, 4]),
+    st.sampled_from([0.0, 1.0, 2.5]),
+)
+def test_linear_law_feedback_linearises(x, x2, x3, y, nu2, nu3, index, b):
+    model = paper_agent(index)
+    law = LinearConsensusLaw(params(law="linear", compensation="none"), [1.0, 0.5], b, DT)
+    slots = [neighbour(2, 1.0, x2, nu2), neighbour(3, 0.5, x3, nu3)]
+    ld = leader(y)
+    u = law_step(law, 0.0, x, model.f(x), model.g(x), 0.0, 0.0, slots, ld)
+    e = law.errors.e
+    want = -sum(a * ek for a, ek in zip(law.params.alpha, e, strict=True))
+    # e^(n) = -sum alpha_k e^(k-1): a linear chain with the Hurwitz polynomial of alpha.
+    assert en_of(law, model, x, u, slots, ld) == pytest.approx(want, rel=1e-9, abs=1e-9)
+
+
+@settings(max_examples=150)
+@given(
+    state,
+    state,
+    state,
+    st.lists(small, min_size=N + 1, max_size=N + 1),
+    small,
+    small,
+    st.sampled_from([1, 2, 3, 4]),
+    st.floats(-2.0, 2.0),
+)
+def test_barrier_law_first_step_gives_en_equal_minus_chi_plus_d_mismatch(
+    x, x2, x3, y, nu2, nu3, index, d_hat
+):
+    # (60): e^(n) = D (d_i - d_hat_i) - sum a_ij (d_j - d_hat_j) - chi + u_s, with u_s(0) = 0.
+    model = paper_agent(index)
+    law = BarrierConsensusLaw(params(compensation="none"), [1.0, 0.5], 1.0, DT)
+    slots = [neighbour(2, 1.0, x2, nu2), neighbour(3, 0.5, x3, nu3)]
+    ld = leader(y)
+    u = law_step(law, 0.0, x, model.f(x), model.g(x), d_hat, 0.1, slots, ld)
+    e = law.errors.e
+    chi = sum(
+        a * sig(ek, bk) for a, ek, bk in zip(law.params.alpha, e, law.params.beta, strict=True)
+    )
+    assert law.chi == pytest.approx(chi, rel=1e-12, abs=1e-12)  # (20)
+    assert law.u_s == 0.0 and law.s == 0.0
+    # With the true d_i equal to d_hat: x_n' = f + g u + d_hat.
+    xn_dot = model.f(x) + model.g(x) * u + d_hat
+    en = sum(s.weight * (xn_dot - s.nu[0]) for s in slots) + 1.0 * (xn_dot - ld.y[N])
+    assert en == pytest.approx(-chi, rel=1e-9, abs=1e-9)
+
+
+def test_barrier_law_s_is_the_difference_of_h_24_25_and_drives_u_s_21():
+    p = params(compensation="none")
+    law = BarrierConsensusLaw(p, [1.0], 1.0, DT)
+    model = paper_agent(1)
+    ld = leader([0.0, 0.0, 0.0, 0.0])
+    s2 = neighbour(2, 1.0, [0.0, 0.0, 0.0], nu=0.0)
+    xs = [[0.1, 0.0, 0.0], [0.1, 0.01, -0.02]]
+    sds = [0.1, 0.09]
+    hs, chis = [], []
+    for x, sd in zip(xs, sds, strict=True):
+        law_step(law, 0.0, x, model.f(x), model.g(x), 0.0, sd, [s2], ld)
+        e = law.errors.e
+        chis.append(law.chi)
+        hs.append(e[N - 1] + (DT * chis[0] if len(chis) == 2 else 0.0) + sd)
+    s = (hs[1] - hs[0]) / DT  # (25)
+    assert law.s == pytest.approx(s, rel=1e-12)
+    k_s = p.K0[0] + p.K[0] * abs(s) * DT  # first adaptive step of (22)
+    assert law.u_s == pytest.approx(-DT * k_s * math.tanh(p.a * s), rel=1e-12)  # (21)
+
+
+def test_laws_need_a_neighbour_or_a_leader_link():
+    for cls in (BarrierConsensusLaw, LinearConsensusLaw):
+        with pytest.raises(ValueError, match="at least one neighbour"):
+            cls(params(), [], 0.0, DT)
+
+
+def test_a_lost_neighbour_drops_out_of_the_degree():
+    # Only valid slots count in D = sum a_ij + b_i (bus.agent_node drops a lost edge).
+    law = LinearConsensusLaw(params(law="linear", compensation="none"), [1.0, 1.0], 1.0, DT)
+    x = [0.5, 0.0, 0.0]
+    ld = leader([0.0, 0.0, 0.0, 0.0])
+    live = neighbour(2, 1.0, [0.5, 0.0, 0.0], nu=0.0)
+    lost = NeighbourSlot(3, 1.0, N)
+    u = law_step(law, 0.0, x, 0.0, 1.0, 0.0, 0.0, [live, lost], ld)
+    assert u == pytest.approx(-40.0 * 0.5 / 2.0)  # D = 2, e = b (x - y0) = 0.5
+
+
+# --- delay compensation: "predict" ---------------------------------------------------------------
+
+
+def poly_state(coeffs: list[float], t: float, order: int) -> list[float]:
+    """[p(t), p'(t), ..., p^(order)(t)] of p(t) = sum c_k t^k."""
+    out = []
+    c = list(coeffs)
+    for _ in range(order + 1):
+        out.append(sum(ck * t**k for k, ck in enumerate(c)))
+        c = [k * ck for k, ck in enumerate(c)][1:] or [0.0]
+    return out
+
+
+@settings(max_examples=100)
+@given(
+    st.lists(st.floats(-3.0, 3.0), min_size=N + 1, max_size=N + 1),
+    st.floats(0.0, 0.2),
+    st.floats(0.0, 5.0),
+)
+def test_predict_is_exact_for_a_neighbour_on_a_polynomial_of_degree_n(coeffs, tau, now):
+    # Position a cubic (n = 3): nu_j = p''' is constant, so the chain of integrators is exact.
+    past = poly_state(coeffs, now - tau, N)
+    present = poly_state(coeffs, now, N)
+    x = [0.3, -0.2, 0.1]
+    comp = ConsensusErrors(N, b=0.0, degree=1.0, compensation="predict")
+    truth = ConsensusErrors(N, b=0.0, degree=1.0, compensation="none")
+    e = list(
+        errors_at(
+            comp, x, [neighbour(2, 1.0, past[:N], past[N], stamp=now - tau)], LeaderSlot(N), now
+        )
+    )
+    e_true = errors_at(
+        truth, x, [neighbour(2, 1.0, present[:N], present[N], stamp=now)], LeaderSlot(N), now
+    )
+    assert e == pytest.approx(e_true, rel=1e-9, abs=1e-9)
+
+
+@settings(max_examples=100)
+@given(st.lists(st.floats(-3.0, 3.0), min_size=N + 1, max_size=N + 1), st.floats(0.0, 0.2))
+def test_predict_is_exact_for_the_leader_on_a_polynomial_of_degree_n(coeffs, tau):
+    now = 1.0
+    comp = ConsensusErrors(N, b=2.0, degree=2.0, compensation="predict")
+    e = list(
+        errors_at(comp, [0.0] * N, [], leader(poly_state(coeffs, now - tau, N), now - tau), now)
+    )
+    want = [-2.0 * v for v in poly_state(coeffs, now, N)[:N]]
+    assert e == pytest.approx(want, rel=1e-9, abs=1e-9)
+
+
+def test_predict_error_is_the_first_neglected_taylor_term():
+    # p = t^4 is one order too many: the position is short by exactly tau^4 (p''''/4! = 1).
+    tau, now = 0.1, 0.5
+    past = poly_state([0, 0, 0, 0, 1.0], now - tau, N)
+    comp = ConsensusErrors(N, b=0.0, degree=1.0, compensation="predict")
+    e = errors_at(
+        comp, [0.0] * N, [neighbour(2, 1.0, past[:N], past[N], stamp=now - tau)], LeaderSlot(N), now
+    )
+    assert -e[0] == pytest.approx(now**4 - tau**4, rel=1e-12)
+
+
+def test_predict_is_a_no_op_when_the_stamp_is_now():
+    x = [0.3, -0.2, 0.1]
+    slot_args = (2, 1.0, [1.0, 2.0, 3.0], 4.0)
+    comp = ConsensusErrors(N, b=1.0, degree=2.0, compensation="predict")
+    none = ConsensusErrors(N, b=1.0, degree=2.0, compensation="none")
+    ld = [0.5, 0.6, 0.7, 0.8]
+    e = list(errors_at(comp, x, [neighbour(*slot_args, stamp=2.0)], leader(ld, 2.0), 2.0))
+    assert e == errors_at(none, x, [neighbour(*slot_args, stamp=2.0)], leader(ld, 2.0), 2.0)
+    # A stamp in the future (clock skew) is not extrapolated backwards either.
+    e_future = errors_at(comp, x, [neighbour(*slot_args, stamp=2.5)], leader(ld, 2.5), 2.0)
+    assert e_future == e
+
+
+def test_predict_does_not_modify_the_slot():
+    slot = neighbour(2, 1.0, [1.0, 2.0, 3.0], 4.0, stamp=0.0)
+    errors_at(
+        ConsensusErrors(N, 0.0, 1.0, compensation="predict"), [0.0] * N, [slot], LeaderSlot(N), 0.1
+    )
+    assert slot.x == [1.0, 2.0, 3.0] and slot.nu == [4.0]
+
+
+@pytest.mark.parametrize("name", ["none", "predict"])
+@pytest.mark.parametrize("cls", [BarrierConsensusLaw, LinearConsensusLaw])
+def test_law_compensation_setting_reaches_the_errors(cls, name):
+    law = cls(params(compensation=name), [1.0], 0.0, DT)
+    assert law.errors.compensation == name
+    # The default compensates (the paper's uncompensated law is opt-in, "none").
+    assert cls(params(), [1.0], 0.0, DT).errors.compensation != "none"
+
+
+def test_relative_mode_is_exact_when_the_relative_motion_is_a_polynomial_of_degree_n():
+    # Own motion sin(t) (anything smooth), neighbour = own + a cubic q(t), sampled 5 steps
+    # late: only r = x_i - x_j = -q is extrapolated, and a cubic is exact for n = 3.
+    q = [0.4, -0.3, 0.2, 0.1]
+    delay, w = 5, 2.0
+    rel = ConsensusErrors(N, b=0.0, degree=w, compensation="relative")
+
+    def own(t):
+        return [math.sin(t), math.cos(t), -math.sin(t)], -math.cos(t)
+
+    def other(t):
+        x, nu = own(t)
+        qs = poly_state(q, t, N)
+        return [x[k] + qs[k] for k in range(N)], nu + qs[N]
+
+    checked = 0
+    for k in range(60):
+        now = k * DT
+        x, nu = own(now)
+        stamp = max(0, k - delay) * DT
+        xj, nuj = other(stamp)
+        e = rel.update(x, nu, [neighbour(2, w, xj, nuj, stamp=stamp)], LeaderSlot(N), now)
+        if k >= delay:
+            xj_now, nuj_now = other(now)
+            assert e == pytest.approx([w * (x[m] - xj_now[m]) for m in range(N)], abs=1e-9)
+            assert rel.nu_sum == pytest.approx(w * nuj_now, abs=1e-9)
+            checked += 1
+    assert checked == 55
