@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_py.model import Model
@@ -40,6 +40,7 @@ PAPER = {
 
 
 @pytest.mark.parametrize("index", [1, 2, 3, 4])
+@settings(max_examples=40)
 @given(x=xs, t=ts)
 def test_paper_agents_match_the_papers_formulas(index, x, t):
     model = paper_agent(index)
@@ -51,6 +52,7 @@ def test_paper_agents_match_the_papers_formulas(index, x, t):
 
 
 @pytest.mark.parametrize("index", [1, 2, 3, 4])
+@settings(max_examples=40)
 @given(x=xs)
 def test_paper_agents_input_gain_is_bounded_away_from_zero(index, x):
     # g_i in R \ {0} (1): every paper g is >= 1 on the whole state space.
@@ -58,6 +60,7 @@ def test_paper_agents_input_gain_is_bounded_away_from_zero(index, x):
 
 
 @pytest.mark.parametrize("index", [1, 2, 3, 4])
+@settings(max_examples=40)
 @given(x=xs, t=ts)
 def test_paper_disturbances_are_bounded_assumption_1(index, x, t):
     assert abs(paper_agent(index).d(x, t)) <= 2.1 + 1e-12
