@@ -158,7 +158,7 @@ class AgentController:
         for a in range(self.m):
             dob = self.dobs[a]
             u = self.laws[a].update(t, self._xa[a], self._f[a], self._g[a], self.d_hat[a],
-                                    dob.s_d, slots, leader)
+                                    dob.s_d, self.nu[a], slots, leader)
             if not math.isfinite(u):
                 self._fault()
                 return self.u

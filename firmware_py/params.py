@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 LAWS = ("barrier", "linear")
-COMPENSATIONS = ("none", "predict", "default")
+COMPENSATIONS = ("none", "predict", "relative", "default")
 
 
 class ParameterError(ValueError):
