@@ -168,6 +168,28 @@ def _error_panels(
     _finish(axes[1], f"{_sym(symbol, True)} [{yu}]", f"{title}, log scale", legend=False)
 
 
+def _grid(
+    rows: int, cols: int, width: float, row_height: float, title: str
+) -> tuple[plt.Figure, np.ndarray]:
+    """A figure of rows x cols axes with fixed margins in inches (a layout engine costs a
+    second full draw per figure)."""
+    height = row_height * rows + 0.8
+    fig, axes = plt.subplots(rows, cols, figsize=(width, height), squeeze=False)
+    top, bottom, gap_h, left, right, gap_w = 0.85, 0.5, 0.75, 0.85, 0.2, 0.9
+    ax_h = (height - top - bottom - gap_h * (rows - 1)) / rows
+    ax_w = (width - left - right - gap_w * (cols - 1)) / cols
+    fig.subplots_adjust(
+        left=left / width,
+        right=1 - right / width,
+        bottom=bottom / height,
+        top=1 - top / height,
+        hspace=gap_h / ax_h,
+        wspace=gap_w / ax_w,
+    )
+    fig.suptitle(title, fontsize=12)
+    return fig, axes.ravel()
+
+
 def _save(fig: plt.Figure, path: Path) -> Path:
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
@@ -189,11 +211,7 @@ def plot_run(
     written: list[Path] = []
 
     def figure(name: str, rows: int, cols: int = 1) -> tuple[plt.Figure, np.ndarray]:
-        fig, axes = plt.subplots(
-            rows, cols, figsize=(8 * cols, 3.2 * rows), squeeze=False, layout="constrained"
-        )
-        fig.suptitle(f"{title}: {name}", fontsize=11)
-        return fig, axes.ravel()
+        return _grid(rows, cols, 8.0 * cols, 3.2, f"{title}: {name}")
 
     fig, axes = figure("trajectories", view.m)
     for a in range(view.m):
@@ -252,11 +270,7 @@ def _overview(view: RunView, path: Path, title: str, measurement: str) -> Path:
     panels.append("u")
     cols = 2
     rows = (len(panels) + 1) // 2
-    fig, axes = plt.subplots(
-        rows, cols, figsize=(13, 3.0 * rows), squeeze=False, layout="constrained"
-    )
-    fig.suptitle(title, fontsize=12)
-    flat = axes.ravel()
+    fig, flat = _grid(rows, cols, 13.0, 3.0, title)
     yu, _ = _units(view)
     for ax, panel in zip(flat, panels, strict=False):
         if panel == "traj":
@@ -314,11 +328,7 @@ def plot_comparison(views: Sequence[RunView], path: str | Path, title: str) -> P
     with_cons = all(v.consensus is not None for v in views)
     with_x = all(v.x_error is not None for v in views)
     panels = 1 + with_cons + with_x
-    fig, axes = plt.subplots(
-        panels, 1, figsize=(9, 3.4 * panels), squeeze=False, layout="constrained"
-    )
-    fig.suptitle(title, fontsize=12)
-    flat = axes.ravel()
+    fig, flat = _grid(panels, 1, 9.0, 3.4, title)
     yu, _ = _units(views[0])
     for r, view in enumerate(views):
         style = STYLES[r % len(STYLES)]
