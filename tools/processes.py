@@ -1,0 +1,1291 @@
+"""The plant, leader and agent processes of a SITL swarm over Zenoh (lockstep and realtime).
+
+One process per part; ``swarm run`` launches them, ``swarm plant|leader|agent`` run
+one by hand (e.g. on separate machines). Keys (``bus.keys``): ``ns/plant/<i>/meas``,
+``ns/leader/ref``, ``ns/agent/<i>/state``, ``ns/plant/<i>/cmd``,
+``ns/agent/<i>/health`` and one liveliness token per process.
+
+Every process: subscribes, declares its liveliness token, then waits (bounded by
+``startup_timeout``) for the tokens of the parts it exchanges data with, so its
+first messages find their subscribers. Zenoh callbacks only append raw payloads
+to an ``Inbox`` (never block, never decode into the controller); the process's
+own thread drains it, so the agent step (``bus.agent_node.AgentNode``) and the
+fault channels run on one thread. SIGTERM/SIGINT set a stop flag that every
+wait checks; sessions and publishers close through their context managers.
+
+Lockstep (deterministic, same numbers as ``sitl.simulator``), one step k:
+  1. the plant publishes every agent's meas of step k (true x_i(t_k));
+  2. the leader publishes the ref of step k when it sees the plant's meas of
+     step k (it subscribes to one agent's meas key: the step tick is the meas);
+  3. agent i waits for its meas of step k, senses, publishes its state, waits
+     for the raw arrival (before fault injection) of every neighbour's state of
+     step k and, if b_i > 0, the ref of step k, then ``deliver(t_k)``,
+     ``act(t_k, k)`` and publishes the cmd. ``now`` of the fault channels is
+     simulated time t_k, so faults are deterministic too;
+  4. the plant waits for every cmd of step k (a rejected cmd never counts) and
+     integrates to k + 1 exactly as ``sitl.simulator`` does.
+  Stall recovery: a plant that got no new cmd for ``resend_after`` seconds
+  publishes the meas of step k again (same bytes); an agent that sees a meas it
+  already used re-publishes its last state (and cmd), the leader its last ref.
+  Receivers ignore copies of what they already have (counted as
+  ``resent_ignored``, not rejected), so a message lost at start-up (a
+  subscription not yet propagated) costs time, never a different result.
+  Every wait is bounded by ``step_timeout`` and reports what it waited for.
+
+Realtime: every process runs ``firmware_py.loop.FixedStepLoop`` at ``dt`` on one
+swarm time base, t = clock - t0 (``--clock monotonic``: one machine; across
+machines use ``--clock realtime`` with PTP/chrony-synchronised clocks and the same
+``--t0`` epoch on every machine). Step k is due at t0 + k dt (agents at
+t0 + k dt + phase, so the plant's meas of step k is usually in). The plant
+integrates each period with the latest command of each agent; agents sense the
+latest meas and act on the freshest neighbour data they have, whatever its age.
+A process that starts after t0 joins at the current step (the plant integrates
+the missed periods first). gc is frozen and disabled for the loop (process-wide).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import logging
+import math
+import os
+import select
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bus import keys
+from bus.agent_node import AgentNode, StalenessPolicy
+from bus.codec import Decoder, encode_cmd, encode_health, encode_meas, encode_ref
+from bus.faults import FaultPlan
+from bus.messages import SeqCounter
+from bus.transport import Bus, LivelinessWatcher, make_config
+from firmware_py.loop import FixedStepLoop
+from sitl.metrics import DIVERGENCE_BOUND, compute_metrics
+from sitl.plant import Plant
+from sitl.scenario import Scenario
+from sitl.simulator import Trace
+
+log = logging.getLogger("swarm.process")
+
+MODES = ("lockstep", "realtime")
+CLOCKS = ("monotonic", "realtime")
+EXIT_OK = 0
+EXIT_PEER_GONE = 3  # a part this process depends on went away (a consequence, not a cause)
+EXIT_TIMEOUT = 4  # a bounded wait ran out (the message says what was missing)
+EXIT_STOPPED = 143  # stopped by SIGTERM/SIGINT before the run was complete
+TRACE_NAME = "trace.npz"
+PARENT_ENV = "SWARM_PARENT_PID"
+_WAIT_SLICE_S = 0.1  # longest sleep between checks of the stop flag
+_PR_SET_PDEATHSIG = 1
+
+
+def report_name(role: str, process_id: int) -> str:
+    """File a process writes its final counters to, inside ``--out``."""
+    return f"{role}.json" if role != "agent" else f"agent-{process_id}.json"
+
+
+# -- options ------------------------------------------------------------------------------------
+
+
+@dataclass
+class ProcessOptions:
+    """Everything a process needs besides the scenario (CLI flags over the ``[bus]`` table)."""
+
+    mode: str = "lockstep"
+    ns: str = keys.DEFAULT_NS
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    out: Path | None = None
+    t0_ns: int | None = None  # realtime: k = 0 is due at t0 on ``clock``
+    t0_from_stdin: bool = False  # realtime: read t0 (integer ns) from the first stdin line
+    clock: str = "monotonic"
+    wait_for: list[tuple[str, int | None]] = field(default_factory=list)
+    startup_timeout: float = 30.0
+    step_timeout: float = 10.0
+    resend_after: float = 0.5
+    health_period: float = 0.1
+    phase_s: float = 0.0004  # realtime agents: loop offset after the plant's deadline
+    inbox_limit: int = 100_000
+
+
+def _as_list(value: Any, name: str) -> list[str]:
+    if value is None:
+        return []
+    if isinstance(value, str):
+        return [value]
+    if isinstance(value, list) and all(isinstance(v, str) for v in value):
+        return list(value)
+    raise ValueError(f"bus.{name} must be an endpoint string or a list of them, got {value!r}")
+
+
+def parse_wait_for(text: str) -> tuple[str, int | None]:
+    """``recorder`` (any id) or ``recorder:0`` -> (role, id or None)."""
+    role, _, ident = text.partition(":")
+    if role not in ("agent", "plant", "leader", "recorder"):
+        raise ValueError(f"--wait-for {text!r}: role must be agent, plant, leader or recorder")
+    if not ident:
+        return role, None
+    if not ident.isdigit():
+        raise ValueError(f"--wait-for {text!r}: id must be an int >= 0")
+    return role, int(ident)
+
+
+def parse_t0(text: str | None) -> tuple[int | None, bool]:
+    """``--t0`` seconds on the swarm clock -> (t0_ns, from_stdin); ``-`` reads it from stdin."""
+    if text is None:
+        return None, False
+    if text.strip() == "-":
+        return None, True
+    try:
+        t0 = float(text)
+    except ValueError:
+        raise ValueError(f"--t0 {text!r}: seconds on the swarm clock, or '-' for stdin") from None
+    if not math.isfinite(t0) or t0 < 0:
+        raise ValueError(f"--t0 {text!r}: must be a finite number >= 0")
+    return round(t0 * 1e9), False
+
+
+def options_from_args(sc: Scenario, args: argparse.Namespace) -> ProcessOptions:
+    """CLI flags first, then the scenario's ``[bus]`` table (listen, connect, ns, mode)."""
+    table = sc.bus
+    mode = args.mode or table.get("mode", "lockstep")
+    if mode not in MODES:
+        raise ValueError(f"mode {mode!r}: must be one of {MODES} (--mode or bus.mode)")
+    ns = keys.validate_ns(args.ns or table.get("ns", keys.DEFAULT_NS))
+    listen = list(args.listen) or _as_list(table.get("listen"), "listen")
+    connect = list(args.connect) or _as_list(table.get("connect"), "connect")
+    # The process that listens at the entry point must not also connect to it (to itself).
+    connect = [ep for ep in connect if ep not in listen]
+    t0_ns, t0_stdin = parse_t0(args.t0)
+    if mode == "realtime" and t0_ns is None and not t0_stdin:
+        raise ValueError(
+            "realtime mode needs --t0: the swarm epoch in seconds on the swarm clock, the same "
+            "for every process (e.g. --t0 $(python3 -c 'import time; print(time.monotonic()+5)')"
+            "), or '-' to read it from stdin; swarm run hands it over itself"
+        )
+    return ProcessOptions(
+        mode=mode,
+        ns=ns,
+        listen=listen,
+        connect=connect,
+        out=Path(args.out) if args.out else None,
+        t0_ns=t0_ns,
+        t0_from_stdin=t0_stdin,
+        clock=args.clock,
+        wait_for=[parse_wait_for(w) for w in args.wait_for],
+        startup_timeout=args.startup_timeout,
+        step_timeout=args.step_timeout,
+        resend_after=args.resend_after,
+        phase_s=ProcessOptions.phase_s if getattr(args, "phase", None) is None else args.phase,
+    )
+
+
+def add_process_args(p: argparse.ArgumentParser) -> None:
+    """The flags shared by ``swarm plant``, ``swarm leader`` and ``swarm agent``."""
+    from .common import add_fault_args, add_scenario_args
+
+    add_scenario_args(p)
+    g = p.add_argument_group("bus (defaults from the scenario's [bus] table)")
+    g.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="EP",
+        help="Zenoh endpoint to listen on (repeatable; default tcp/127.0.0.1:0)",
+    )
+    g.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="EP",
+        help="Zenoh endpoint to join, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    g.add_argument("--mode", choices=MODES, default=None, help="lockstep (default) or realtime")
+    g.add_argument("--ns", default=None, help="key namespace (default swarm)")
+    g.add_argument(
+        "--wait-for",
+        action="append",
+        default=[],
+        metavar="ROLE[:ID]",
+        help="also wait for this liveliness token before stepping (e.g. recorder)",
+    )
+    g.add_argument(
+        "--startup-timeout",
+        type=float,
+        default=30.0,
+        help="seconds to wait for the other parts at start",
+    )
+    g.add_argument(
+        "--step-timeout",
+        type=float,
+        default=10.0,
+        help="lockstep: seconds to wait for one step's messages",
+    )
+    g.add_argument(
+        "--resend-after",
+        type=float,
+        default=0.5,
+        help="lockstep: seconds without progress before the plant re-publishes a step",
+    )
+    t = p.add_argument_group("realtime")
+    t.add_argument(
+        "--t0",
+        default=None,
+        help="swarm epoch: seconds on --clock at which step 0 is due; '-' reads "
+        "integer nanoseconds from the first line of stdin (swarm run does)",
+    )
+    t.add_argument(
+        "--clock",
+        choices=CLOCKS,
+        default="monotonic",
+        help="swarm clock: monotonic (one machine) or realtime (synchronised clocks)",
+    )
+    p.add_argument("--out", default=None, help="folder for the final report (and the trace)")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    add_fault_args(p)
+
+
+# -- plumbing ----------------------------------------------------------------------------------
+
+
+class Inbox:
+    """Raw messages from Zenoh callbacks to the process's thread: (kind, id, payload).
+
+    ``put`` never blocks and never raises; beyond ``limit`` pending items new ones
+    are dropped and counted (a flood must not eat the memory).
+    """
+
+    def __init__(self, limit: int = 100_000) -> None:
+        self._items: deque[tuple[str, int, bytes]] = deque()
+        self._cond = threading.Condition()
+        self.limit = limit
+        self.dropped = 0
+        self.received = 0
+
+    def put(self, kind: str, ident: int, payload: bytes) -> None:
+        with self._cond:
+            if len(self._items) >= self.limit:
+                self.dropped += 1
+                return
+            self._items.append((kind, ident, payload))
+            self.received += 1
+            self._cond.notify()
+
+    def wake(self, *_args: object) -> None:
+        """Wake a waiting ``take`` (e.g. a liveliness change)."""
+        with self._cond:
+            self._cond.notify_all()
+
+    def take(self, timeout: float = 0.0) -> list[tuple[str, int, bytes]]:
+        """Everything pending, waiting up to ``timeout`` s for the first item."""
+        with self._cond:
+            if not self._items and timeout > 0.0:
+                self._cond.wait(timeout)
+            if not self._items:
+                return []
+            items = list(self._items)
+            self._items.clear()
+            return items
+
+
+class StopFlag:
+    """SIGTERM/SIGINT -> a flag every wait checks (handlers restored on exit)."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.signal_name = ""
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> StopFlag:
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGTERM, signal.SIGINT):
+                self._previous[s] = signal.signal(s, self._on_signal)
+        return self
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        self.signal_name = signal.Signals(signum).name
+        self.event.set()
+
+    def __exit__(self, *_exc: object) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+
+    def is_set(self) -> bool:
+        return self.event.is_set()
+
+
+def die_with_parent() -> None:
+    """If started by ``swarm run`` (``SWARM_PARENT_PID``), get SIGTERM when it dies."""
+    parent = os.environ.get(PARENT_ENV)
+    if not parent or not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != int(parent):  # it died before prctl took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def _names(ids: Iterable[int]) -> str:
+    return ", ".join("the leader" if i == 0 else f"agent {i}" for i in ids)
+
+
+def clock_ns(name: str) -> Callable[[], int]:
+    if name not in CLOCKS:
+        raise ValueError(f"clock {name!r}: must be one of {CLOCKS}")
+    return time.monotonic_ns if name == "monotonic" else time.time_ns
+
+
+def _clean_counters(counters: Mapping[str, Any]) -> dict[str, int | float]:
+    """Only finite numbers (health messages reject anything else)."""
+    out: dict[str, int | float] = {}
+    for k, v in counters.items():
+        if isinstance(v, bool):
+            out[k] = int(v)
+        elif isinstance(v, int) or (isinstance(v, float) and math.isfinite(v)):
+            out[k] = v
+    return out
+
+
+def loop_counters(stats: Any) -> dict[str, int | float]:
+    """The health/report view of ``LoopStats`` (None/NaN fields left out)."""
+    if stats is None:
+        return {}
+    d = stats.as_dict()
+    picked = {
+        "overruns": d["overruns"],
+        "missed_periods": d["missed_periods"],
+        "loop_steps": d["steps"],
+        "loop_jitter_us_p50": d["jitter_us_p50"],
+        "loop_jitter_us_p99": d["jitter_us_p99"],
+        "loop_jitter_us_max": d["jitter_us_max"],
+        "loop_exec_us_p99": d["exec_us_p99"],
+        "loop_exec_us_max": d["exec_us_max"],
+    }
+    return _clean_counters({k: v for k, v in picked.items() if v is not None})
+
+
+class _Part:
+    """What the three processes share: the bus, liveliness, start-up wait, stop, report."""
+
+    role = "part"
+
+    def __init__(self, sc: Scenario, opts: ProcessOptions, process_id: int) -> None:
+        self.sc = sc
+        self.opts = opts
+        self.id = process_id
+        self.ns = opts.ns
+        self.dt = sc.dt
+        self.steps = sc.steps
+        self.inbox = Inbox(opts.inbox_limit)
+        self.stop = StopFlag()
+        self.watcher: LivelinessWatcher | None = None
+        self.loop: FixedStepLoop | None = None
+        self.step = -1  # last completed step
+        self.exit_reason = ""
+        self.counters: dict[str, int] = {"resends": 0, "resent_ignored": 0, "unexpected_step": 0}
+        self.name = f"{self.role} {process_id}" if self.role == "agent" else self.role
+
+    # Peers whose tokens must be up before the first message (overridden per role).
+    def peers(self) -> list[tuple[str, int | None]]:
+        return []
+
+    def subscribe(self, bus: Bus) -> None:
+        raise NotImplementedError
+
+    def run_lockstep(self, bus: Bus) -> int:
+        raise NotImplementedError
+
+    def run_realtime(self, bus: Bus, start_ns: int, clock: Callable[[], int]) -> int:
+        raise NotImplementedError
+
+    def report(self) -> dict[str, Any]:
+        return {
+            "role": self.role,
+            "id": self.id,
+            "step": self.step,
+            "exit_reason": self.exit_reason,
+            "counters": dict(self.counters),
+            "inbox_dropped": self.inbox.dropped,
+        }
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def main(self) -> int:
+        die_with_parent()
+        config = make_config(listen=self.opts.listen, connect=self.opts.connect)
+        code = EXIT_OK
+        bus = Bus(config, ns=self.ns)
+        try:
+            bus.open()
+        except Exception as exc:  # zenoh.ZError: e.g. the listen port is taken
+            log.error(
+                "%s: cannot open the Zenoh session (listen %s, connect %s): %s",
+                self.name,
+                self.opts.listen,
+                self.opts.connect,
+                exc,
+            )
+            return 2
+        with self.stop, bus:
+            self.watcher = bus.watch_liveliness(self.inbox.wake)
+            self.subscribe(bus)
+            bus.declare_liveliness(self.role, self.id)
+            code = self._wait_for_peers()
+            if code == EXIT_OK:
+                code = self._run(bus)
+            self.finish(bus, code)
+        self._write_report(code)
+        if code != EXIT_OK:
+            log.error("%s: exit %d: %s", self.name, code, self.exit_reason)
+        return code
+
+    def _run(self, bus: Bus) -> int:
+        if self.opts.mode == "lockstep":
+            return self.run_lockstep(bus)
+        clock = clock_ns(self.opts.clock)
+        t0_ns = self.opts.t0_ns
+        if self.opts.t0_from_stdin:
+            t0_ns = self._read_t0()
+            if t0_ns is None:
+                return self._stopped_or(EXIT_TIMEOUT, "no t0 on stdin")
+        assert t0_ns is not None
+        return self.run_realtime(bus, t0_ns, clock)
+
+    def finish(self, bus: Bus, code: int) -> None:
+        """Last words before the session closes (agents: the final health message)."""
+
+    def _stopped_or(self, code: int, reason: str) -> int:
+        if self.stop.is_set():
+            self.exit_reason = f"stopped by {self.stop.signal_name or 'request'}"
+            return EXIT_STOPPED
+        self.exit_reason = reason
+        return code
+
+    def _wait_for_peers(self) -> int:
+        needed = self.peers() + list(self.opts.wait_for)
+        assert self.watcher is not None
+        deadline = time.monotonic() + self.opts.startup_timeout
+
+        def missing(alive: set[tuple[str, int]]) -> list[str]:
+            out = []
+            for role, ident in needed:
+                if ident is None:
+                    if not any(r == role for r, _ in alive):
+                        out.append(role)
+                elif (role, ident) not in alive:
+                    out.append(f"{role} {ident}" if role == "agent" else role)
+            return out
+
+        while True:
+            lacking = missing(self.watcher.alive())
+            if not lacking:
+                return EXIT_OK
+            if self.stop.is_set() or time.monotonic() >= deadline:
+                return self._stopped_or(
+                    EXIT_TIMEOUT,
+                    f"start-up: waited {self.opts.startup_timeout:g} s for the liveliness of "
+                    f"{', '.join(lacking)} (ns {self.ns!r}; are they running and connected?)",
+                )
+            self.watcher.wait_until(lambda alive: not missing(alive), _WAIT_SLICE_S)
+
+    def _read_t0(self) -> int | None:
+        deadline = time.monotonic() + self.opts.startup_timeout
+        buf = b""
+        fd = sys.stdin.fileno()
+        while not self.stop.is_set() and time.monotonic() < deadline:
+            ready, _, _ = select.select([fd], [], [], _WAIT_SLICE_S)
+            if not ready:
+                continue
+            chunk = os.read(fd, 64)
+            if not chunk:
+                return None
+            buf += chunk
+            if b"\n" in buf:
+                line = buf.split(b"\n", 1)[0].strip()
+                try:
+                    return int(line)
+                except ValueError:
+                    log.error("%s: t0 on stdin must be integer ns, got %r", self.name, line)
+                    return None
+        return None
+
+    def gone(self, role: str, ident: int) -> bool:
+        assert self.watcher is not None
+        return not self.watcher.is_alive(role, ident)
+
+    def start_realtime(
+        self, t0_ns: int, offset_ns: int, clock: Callable[[], int]
+    ) -> tuple[FixedStepLoop, int, int]:
+        """The loop, the first swarm step to run and its deadline (joins late starts on grid)."""
+        loop = FixedStepLoop(self.dt, spin_s=0.0, clock=clock, disable_gc=True)
+        start = t0_ns + offset_ns
+        now = clock()
+        k0 = 0
+        if now > start:
+            k0 = (now - start) // loop.period_ns + 1
+            log.warning(
+                "%s: started %.3f s after t0: joining at step %d",
+                self.name,
+                (now - start) / 1e9,
+                k0,
+            )
+        self.loop = loop
+        return loop, k0, start + k0 * loop.period_ns
+
+    def _write_report(self, code: int) -> None:
+        if self.opts.out is None:
+            return
+        from .common import out_dir, write_json
+
+        d = out_dir(self.opts.out)
+        data = self.report()
+        data["exit_code"] = code
+        write_json(d / report_name(self.role, self.id), data)
+
+
+# -- plant --------------------------------------------------------------------------------------
+
+
+class PlantProcess(_Part):
+    """The plant (1) of every agent: meas out, cmds in, RK4 exactly as ``sitl.simulator``."""
+
+    role = "plant"
+
+    def __init__(self, sc: Scenario, opts: ProcessOptions) -> None:
+        super().__init__(sc, opts, 0)
+        self.ids = sc.agent_ids
+        self.index = {i: q for q, i in enumerate(self.ids)}
+        self.plant = Plant(
+            [sc.models[i] for i in self.ids], [sc.agent_spec(i).x0 for i in self.ids]
+        )
+        self.leader = sc.leader()
+        self.decoder = Decoder(sc.n, sc.m)
+        self.seq = SeqCounter()
+        n, m, steps, N = sc.n, sc.m, self.steps, len(self.ids)
+        self.trace = Trace(
+            ids=list(self.ids),
+            t=np.arange(steps + 1) * self.dt,
+            x=np.full((steps + 1, N, m * n), np.nan),
+            x_hat=np.full((steps + 1, N, m * n), np.nan),
+            y0=np.zeros((steps + 1, m * (n + 1))),
+            u=np.zeros((steps + 1, N, m)),
+            d=np.zeros((steps + 1, N, m)),
+            d_hat=np.full((steps + 1, N, m), np.nan),
+            n=n,
+            m=m,
+        )
+        self.ref = [0.0] * (m * (n + 1))
+        self.u = [[0.0] * m for _ in self.ids]
+        self.last_cmd_step = [-1] * N
+        self.diverged = False
+        self.counters.update({"cmd_stale": 0, "cmd_duplicate": 0, "cmd_late_steps": 0})
+        self.wall_s = 0.0
+        self.publishers: dict[int, Any] = {}
+
+    def peers(self) -> list[tuple[str, int | None]]:
+        return [("leader", 0), *(("agent", i) for i in self.ids)]
+
+    def subscribe(self, bus: Bus) -> None:
+        put = self.inbox.put
+        for i in self.ids:
+            bus.subscribe(keys.plant_cmd(self.ns, i), lambda _k, p, i=i: put("cmd", i, p))
+        self.publishers = {i: bus.publisher(keys.plant_meas(self.ns, i)) for i in self.ids}
+
+    # One step's bookkeeping, shared by both modes and identical to sitl.simulator.
+    def _record_state(self, k: int) -> None:
+        t = k * self.dt
+        self.leader.derivatives(t, self.ref)
+        self.trace.y0[k] = self.ref
+        for q in range(len(self.ids)):
+            self.trace.x[k, q] = self.plant.x[q]
+
+    def _publish_meas(self, k: int) -> list[tuple[Any, bytes]]:
+        t = k * self.dt
+        sent = []
+        for q, i in enumerate(self.ids):
+            payload = encode_meas(i, self.seq.next(), t, k, self.plant.x[q])
+            self.publishers[i].put(payload)
+            sent.append((self.publishers[i], payload))
+        return sent
+
+    def _integrate(self, k: int) -> bool:
+        """Record u, d of step k and advance to k + 1; False once diverged."""
+        sc, tr, plant, t = self.sc, self.trace, self.plant, k * self.dt
+        n, m = sc.n, sc.m
+        for q, i in enumerate(self.ids):
+            tr.u[k, q] = self.u[q]
+            model = sc.models[i]
+            for a in range(m):
+                xa = plant.x[q][a * n : (a + 1) * n]
+                tr.d[k, q, a] = model.d(xa, t) if m == 1 else model.d(xa, t, a)
+        try:
+            plant.step(t, self.u, self.dt)
+        except (OverflowError, ValueError, ZeroDivisionError):
+            self.diverged = True
+        if self.diverged or not all(
+            math.isfinite(v) and abs(v) < DIVERGENCE_BOUND for x in plant.x for v in x
+        ):
+            self.diverged = True
+            tr.steps_done = k + 1
+            log.warning("plant: diverged at step %d (t = %.3f s)", k, t)
+            return False
+        self.step = k + 1
+        return True
+
+    def _take_cmd(self, i: int, payload: bytes) -> int | None:
+        """Decode agent i's cmd into ``self.u``; returns its step, None if rejected."""
+        fields = self.decoder.parse_cmd(payload, i)
+        if fields is None:
+            return None  # counted in decoder.rejected
+        q = self.index[i]
+        step = fields[2]
+        if step <= self.last_cmd_step[q]:
+            self.counters["cmd_stale" if step < self.last_cmd_step[q] else "cmd_duplicate"] += 1
+            return None
+        self.last_cmd_step[q] = step
+        self.u[q][:] = fields[3]
+        return step
+
+    def run_lockstep(self, bus: Bus) -> int:
+        wall0 = time.perf_counter()
+        ids, N = self.ids, len(self.ids)
+        for k in range(self.steps + 1):
+            self._record_state(k)
+            if k == self.steps:
+                break
+            sent = self._publish_meas(k)
+            have = [False] * N
+            waiting = N
+            started = last_progress = time.monotonic()
+            while waiting:
+                for _kind, i, payload in self.inbox.take(_WAIT_SLICE_S):
+                    q = self.index[i]
+                    if have[q]:
+                        # A re-sent copy (or a replay) of a cmd already used: not data.
+                        if self.decoder.parse_cmd(payload, i) is not None:
+                            self.counters["resent_ignored"] += 1
+                        continue
+                    fields = self.decoder.parse_cmd(payload, i)
+                    if fields is None:
+                        continue
+                    if fields[2] != k:
+                        s = fields[2]
+                        reason = (
+                            "resent_ignored"
+                            if s == k - 1
+                            else "cmd_stale"
+                            if s < k
+                            else "unexpected_step"
+                        )
+                        self.counters[reason] += 1
+                        continue
+                    # Same as sitl.simulator: the validated u (a rejected cmd never gets here,
+                    # agents publish zeros for a u that would not validate).
+                    self.u[q][:] = fields[3]
+                    self.last_cmd_step[q] = k
+                    have[q] = True
+                    waiting -= 1
+                    last_progress = time.monotonic()
+                if not waiting:
+                    break
+                now = time.monotonic()
+                missing = [i for q, i in enumerate(ids) if not have[q]]
+                gone = [i for i in missing if self.gone("agent", i)]
+                if gone or self.stop.is_set():
+                    return self._stopped_or(
+                        EXIT_PEER_GONE,
+                        f"step {k}: agent(s) {gone} went away while the plant waited for their cmd",
+                    )
+                if now - started > self.opts.step_timeout:
+                    return self._stopped_or(
+                        EXIT_TIMEOUT,
+                        f"step {k} (t = {k * self.dt:.3f} s): waited {self.opts.step_timeout:g} s "
+                        f"for the cmd of step {k} from agent(s) {missing}",
+                    )
+                if now - last_progress > self.opts.resend_after:
+                    for publisher, payload in sent:
+                        publisher.put(payload)
+                    self.counters["resends"] += 1
+                    last_progress = now
+            if not self._integrate(k):
+                break
+        if not self.diverged:
+            self.trace.steps_done = self.steps
+        self.wall_s = time.perf_counter() - wall0
+        self.exit_reason = "diverged" if self.diverged else "done"
+        return EXIT_OK
+
+    def run_realtime(self, bus: Bus, t0_ns: int, clock: Callable[[], int]) -> int:
+        loop, k0, start_ns = self.start_realtime(t0_ns, 0, clock)
+        self._record_state(0)
+        self.step = 0
+        wall0 = time.perf_counter()
+
+        def step(k_loop: int, _deadline: float) -> bool:
+            k = min(k0 + k_loop, self.steps)
+            for _kind, i, payload in self.inbox.take():
+                cmd_step = self._take_cmd(i, payload)
+                if cmd_step is not None and cmd_step < k - 1:
+                    self.counters["cmd_late_steps"] += k - 1 - cmd_step
+            # Integrate every period since the last one (several after a late wake-up),
+            # each with the latest command of each agent held.
+            while self.step < k:
+                if not self._integrate(self.step):
+                    return False
+                self._record_state(self.step)
+            if k >= self.steps:
+                return False
+            self._publish_meas(k)
+            return True
+
+        loop.run(step, stop=self.stop.event, start_ns=start_ns)
+        self.wall_s = time.perf_counter() - wall0
+        if self.diverged:
+            self.exit_reason = "diverged"
+            return EXIT_OK
+        if self.step < self.steps:
+            return self._stopped_or(EXIT_STOPPED, f"stopped at step {self.step}")
+        self.trace.steps_done = self.steps
+        self.exit_reason = "done"
+        return EXIT_OK
+
+    def report(self) -> dict[str, Any]:
+        out = super().report()
+        out["counters"].update(
+            {f"rejected_cmd_{k}": v for k, v in self.decoder.rejected.items() if v}
+        )
+        out["rejected_messages"] = self.decoder.total_rejected()
+        out["diverged"] = self.diverged
+        out["wall_s"] = self.wall_s
+        out["loop"] = loop_counters(self.loop.stats) if self.loop is not None else {}
+        return out
+
+    def finish(self, bus: Bus, code: int) -> None:
+        if self.opts.out is None or code != EXIT_OK:
+            return
+        from .common import out_dir, write_json
+
+        d = out_dir(self.opts.out)
+        self.trace.save(str(d / TRACE_NAME))
+        metrics = trace_metrics(
+            self.sc,
+            self.trace,
+            self.opts.mode,
+            self.diverged,
+            extra={"dt": self.dt, "wall_s": self.wall_s, "plant": self.report()},
+        )
+        write_json(d / "metrics.json", metrics)
+
+
+def trace_metrics(
+    sc: Scenario, trace: Trace, mode: str, diverged: bool, extra: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
+    """``sitl.metrics.compute_metrics`` of a plant trace, offsets removed as ``swarm sim`` does."""
+    y, y0 = trace.outputs()
+    if any(a.extra.get("offset") for a in sc.agents):
+        off = np.array([sc.agent_spec(i).extra.get("offset") or [0.0] * sc.m for i in trace.ids])
+        y = y - off[None, :, :]
+    return compute_metrics(
+        scenario=sc.name,
+        mode=mode,
+        ids=trace.ids,
+        t=trace.t,
+        y=y,
+        y0=y0,
+        u=trace.u,
+        edges=sc.edges,
+        b=sc.b,
+        window=sc.rms_window,
+        steps=trace.steps_done,
+        diverged=diverged,
+        extra=extra,
+    )
+
+
+# -- leader -------------------------------------------------------------------------------------
+
+
+class LeaderProcess(_Part):
+    """The virtual leader: y0 and its derivatives on ``ns/leader/ref`` once per step."""
+
+    role = "leader"
+
+    def __init__(self, sc: Scenario, opts: ProcessOptions) -> None:
+        super().__init__(sc, opts, 0)
+        self.reference = sc.leader()
+        self.ref = [0.0] * (sc.m * (sc.n + 1))
+        self.seq = SeqCounter()
+        # The step tick in lockstep: the plant's meas of the first agent.
+        self.tick_id = sc.agent_ids[0]
+        self.decoder = Decoder(sc.n, sc.m)
+        self.publisher: Any = None
+        self.listeners = [i for i in sc.agent_ids if sc.b.get(i, 0.0) > 0.0]
+
+    def peers(self) -> list[tuple[str, int | None]]:
+        peers: list[tuple[str, int | None]] = [("agent", i) for i in self.listeners]
+        if self.opts.mode == "lockstep":
+            peers.append(("plant", 0))
+        return peers
+
+    def subscribe(self, bus: Bus) -> None:
+        if self.opts.mode == "lockstep":
+            put = self.inbox.put
+            bus.subscribe(
+                keys.plant_meas(self.ns, self.tick_id), lambda _k, p: put("meas", self.tick_id, p)
+            )
+        self.publisher = bus.publisher(keys.leader_ref(self.ns))
+
+    def _ref(self, k: int) -> bytes:
+        t = k * self.dt
+        self.reference.derivatives(t, self.ref)
+        return encode_ref(self.seq.next(), t, k, self.ref)
+
+    def run_lockstep(self, bus: Bus) -> int:
+        last_payload = b""
+        waited_since = time.monotonic()
+        while self.step < self.steps - 1:
+            for _kind, i, payload in self.inbox.take(_WAIT_SLICE_S):
+                fields = self.decoder.parse_meas(payload, i)
+                if fields is None:
+                    continue  # counted in decoder.rejected
+                k = fields[2]
+                if k == self.step + 1:
+                    last_payload = self._ref(k)
+                    self.publisher.put(last_payload)
+                    self.step = k
+                    waited_since = time.monotonic()
+                elif k == self.step and last_payload:
+                    self.publisher.put(last_payload)  # the plant re-sent the step
+                    self.counters["resends"] += 1
+                else:
+                    self.counters["unexpected_step"] += 1
+            if self.step >= self.steps - 1:
+                break
+            if self.stop.is_set():
+                return self._stopped_or(EXIT_STOPPED, "")
+            if self.gone("plant", 0):
+                self.exit_reason = f"the plant left after step {self.step}"
+                log.info("leader: %s", self.exit_reason)
+                return EXIT_OK
+            if time.monotonic() - waited_since > self.opts.step_timeout:
+                return self._stopped_or(
+                    EXIT_TIMEOUT,
+                    f"waited {self.opts.step_timeout:g} s for the plant's meas of step "
+                    f"{self.step + 1} (the step tick)",
+                )
+        self._linger(last_payload)
+        self.exit_reason = "done"
+        return EXIT_OK
+
+    def _linger(self, last_payload: bytes) -> None:
+        # Answer re-sends of the last step until the plant is done (it may have lost our ref).
+        deadline = time.monotonic() + self.opts.step_timeout
+        while not self.stop.is_set() and not self.gone("plant", 0) and time.monotonic() < deadline:
+            for _kind, i, payload in self.inbox.take(_WAIT_SLICE_S):
+                fields = self.decoder.parse_meas(payload, i)
+                if fields is not None and fields[2] == self.step:
+                    self.publisher.put(last_payload)
+                    self.counters["resends"] += 1
+
+    def run_realtime(self, bus: Bus, t0_ns: int, clock: Callable[[], int]) -> int:
+        loop, k0, start_ns = self.start_realtime(t0_ns, 0, clock)
+
+        def step(k_loop: int, _deadline: float) -> bool:
+            k = k0 + k_loop
+            if k >= self.steps:
+                return False
+            self.publisher.put(self._ref(k))
+            self.step = k
+            return k < self.steps - 1
+
+        loop.run(step, stop=self.stop.event, start_ns=start_ns)
+        if self.step < self.steps - 1:
+            return self._stopped_or(EXIT_STOPPED, f"stopped at step {self.step}")
+        self.exit_reason = "done"
+        return EXIT_OK
+
+    def report(self) -> dict[str, Any]:
+        out = super().report()
+        out["rejected_messages"] = self.decoder.total_rejected()
+        out["loop"] = loop_counters(self.loop.stats) if self.loop is not None else {}
+        return out
+
+
+# -- agent --------------------------------------------------------------------------------------
+
+
+class AgentProcess(_Part):
+    """One agent: ``AgentNode`` (the shared step) between the bus and the firmware."""
+
+    role = "agent"
+
+    def __init__(
+        self, sc: Scenario, agent_id: int, opts: ProcessOptions, faults: FaultPlan | None = None
+    ) -> None:
+        sc.agent_spec(agent_id)  # a clear error for an unknown id
+        super().__init__(sc, opts, agent_id)
+        self.faults = faults if faults is not None else FaultPlan.from_config(sc.faults, 0)
+        self.node = AgentNode(
+            sc.make_agent(agent_id),
+            self.faults,
+            StalenessPolicy(sc.staleness),
+            sc.agent_spec(agent_id).extra.get("offset"),
+        )
+        self.neighbours = list(sc.neighbours(agent_id))
+        self.hears_leader = self.node.hears_leader
+        # Step peeks of raw payloads (lockstep arrivals); their counts are not reported.
+        self.peek = Decoder(sc.n, sc.m)
+        self.cmd_check = Decoder(sc.n, sc.m)
+        self.fallback_seq = SeqCounter()
+        self.zero_u = [0.0] * sc.m
+        self.counters.update({"cmd_invalid_zeroed": 0, "steps_without_meas": 0})
+        self.pub_state: Any = None
+        self.pub_cmd: Any = None
+        self.pub_health: Any = None
+        self.health_seq = SeqCounter()
+        self.last_health = -math.inf
+
+    def peers(self) -> list[tuple[str, int | None]]:
+        peers: list[tuple[str, int | None]] = [("plant", 0)]
+        peers += [("agent", j) for j in self.neighbours]
+        if self.hears_leader:
+            peers.append(("leader", 0))
+        return peers
+
+    def subscribe(self, bus: Bus) -> None:
+        put, ns, i = self.inbox.put, self.ns, self.id
+        bus.subscribe(keys.plant_meas(ns, i), lambda _k, p: put("meas", i, p))
+        for j in self.neighbours:
+            bus.subscribe(keys.agent_state(ns, j), lambda _k, p, j=j: put("state", j, p))
+        if self.hears_leader:
+            bus.subscribe(keys.leader_ref(ns), lambda _k, p: put("ref", 0, p))
+        self.pub_state = bus.publisher(keys.agent_state(ns, i))
+        self.pub_cmd = bus.publisher(keys.plant_cmd(ns, i))
+        self.pub_health = bus.publisher(keys.agent_health(ns, i))
+
+    def _checked_cmd(self, cmd: bytes, t: float, k: int) -> bytes:
+        # sitl.simulator applies zeros for a cmd that fails validation; publish those zeros,
+        # so the plant never has to tell our invalid cmd from injected garbage.
+        if self.cmd_check.parse_cmd(cmd, self.id) is not None:
+            return cmd
+        self.counters["cmd_invalid_zeroed"] += 1
+        return encode_cmd(self.id, self.fallback_seq.next(), t, k, self.zero_u)
+
+    # -- lockstep --------------------------------------------------------------------------
+
+    def run_lockstep(self, bus: Bus) -> int:
+        node, dt = self.node, self.dt
+        self.last_state = self.last_cmd = b""
+        for k in range(self.steps):
+            t = k * dt
+            self.k, self.t = k, t
+            self.meas_ok = False
+            self.sensed = False
+            self.arrived = {j: False for j in self.neighbours}
+            self.ref_ok = not self.hears_leader
+            code = self._wait(lambda: self.meas_ok, self._missing_meas)
+            if code != EXIT_OK:
+                return code
+            self.last_state = node.sense(t, k)
+            self.sensed = True
+            self.pub_state.put(self.last_state)
+            code = self._wait(
+                lambda: self.ref_ok and all(self.arrived.values()), self._missing_inputs
+            )
+            if code != EXIT_OK:
+                return code
+            node.deliver(t)
+            self.last_cmd = self._checked_cmd(node.act(t, k), t, k)
+            self.pub_cmd.put(self.last_cmd)
+            self.step = k
+            self._maybe_health(k)
+        self._linger()
+        self.exit_reason = "done"
+        return EXIT_OK
+
+    def _linger(self) -> None:
+        # Answer re-sends of the last step until the plant is done (it may have lost our cmd).
+        self.k, self.t = self.steps, self.steps * self.dt
+        self.arrived = {}
+        self.meas_ok = self.sensed = False
+        self.ref_ok = True
+        deadline = time.monotonic() + self.opts.step_timeout
+        while not self.stop.is_set() and not self.gone("plant", 0) and time.monotonic() < deadline:
+            self._handle_lockstep(self.inbox.take(_WAIT_SLICE_S))
+
+    def _missing_meas(self) -> str:
+        return f"the plant's meas of step {self.k}"
+
+    def _missing_inputs(self) -> str:
+        what = []
+        late = [j for j, ok in self.arrived.items() if not ok]
+        if late:
+            what.append(f"the state of step {self.k} from agent(s) {late}")
+        if not self.ref_ok:
+            what.append(f"the leader's ref of step {self.k}")
+        return " and ".join(what)
+
+    def _wait(self, done: Callable[[], bool], what: Callable[[], str]) -> int:
+        started = time.monotonic()
+        timeout = 0.0
+        while True:
+            self._handle_lockstep(self.inbox.take(timeout))
+            if done():
+                return EXIT_OK
+            timeout = _WAIT_SLICE_S
+            if self.stop.is_set():
+                return self._stopped_or(EXIT_STOPPED, "")
+            if self.gone("plant", 0):
+                self.exit_reason = f"the plant left at step {self.k}"
+                log.info("agent %d: %s", self.id, self.exit_reason)
+                return EXIT_OK
+            if self.sensed:
+                gone = [j for j, ok in self.arrived.items() if not ok and self.gone("agent", j)]
+                if not self.ref_ok and self.gone("leader", 0):
+                    gone.append(0)
+                if gone:
+                    return self._stopped_or(
+                        EXIT_PEER_GONE,
+                        f"step {self.k}: {_names(gone)} went away while this agent waited for "
+                        f"{what()}",
+                    )
+            if time.monotonic() - started > self.opts.step_timeout:
+                return self._stopped_or(
+                    EXIT_TIMEOUT,
+                    f"step {self.k} (t = {self.t:.3f} s): waited {self.opts.step_timeout:g} s "
+                    f"for {what()}",
+                )
+
+    def _handle_lockstep(self, items: Iterable[tuple[str, int, bytes]]) -> None:
+        node, k, t, peek, c = self.node, self.k, self.t, self.peek, self.counters
+        for kind, sender, payload in items:
+            if kind == "state":
+                fields = peek.parse_state(payload, sender)
+                if fields is None:
+                    node.receive_state(sender, payload, t)  # rejected and counted there
+                    continue
+                s = fields[2]
+                if s == k:
+                    if self.arrived[sender]:
+                        c["resent_ignored"] += 1
+                        continue
+                    self.arrived[sender] = True
+                    node.receive_state(sender, payload, t)
+                elif s == k - 1:
+                    c["resent_ignored"] += 1  # a neighbour re-sent its previous step
+                elif s < k:
+                    node.receive_state(sender, payload, t)  # a replay: the table rejects it
+                else:
+                    c["unexpected_step"] += 1
+            elif kind == "meas":
+                fields = peek.parse_meas(payload, sender)
+                if fields is None:
+                    node.receive_meas(payload, t)  # rejected and counted there
+                    continue
+                s = fields[2]
+                if s == k and not self.meas_ok:
+                    self.meas_ok = node.receive_meas(payload, t)
+                elif s == k:
+                    c["resent_ignored"] += 1
+                    if self.sensed:  # the plant re-sent the step: our state may be lost
+                        self.pub_state.put(self.last_state)
+                        c["resends"] += 1
+                elif s == k - 1 and self.last_cmd:
+                    c["resent_ignored"] += 1
+                    self.pub_state.put(self.last_state)
+                    self.pub_cmd.put(self.last_cmd)
+                    c["resends"] += 1
+                elif s < k:
+                    node.receive_meas(payload, t)  # a replay: rejected as stale there
+                else:
+                    c["unexpected_step"] += 1
+            else:  # ref
+                fields = peek.parse_ref(payload)
+                if fields is None:
+                    node.receive_ref(payload, t)
+                    continue
+                s = fields[2]
+                if s == k:
+                    if self.ref_ok:
+                        c["resent_ignored"] += 1
+                        continue
+                    self.ref_ok = True
+                    node.receive_ref(payload, t)
+                elif s == k - 1:
+                    c["resent_ignored"] += 1
+                elif s < k:
+                    node.receive_ref(payload, t)
+                else:
+                    c["unexpected_step"] += 1
+
+    # -- realtime --------------------------------------------------------------------------
+
+    def run_realtime(self, bus: Bus, t0_ns: int, clock: Callable[[], int]) -> int:
+        phase_ns = round(self.opts.phase_s * 1e9)
+        loop, k0, start_ns = self.start_realtime(t0_ns, phase_ns, clock)
+        node, dt, c = self.node, self.dt, self.counters
+
+        def step(k_loop: int, _deadline: float) -> bool:
+            k = k0 + k_loop
+            if k >= self.steps:
+                return False
+            t = k * dt
+            for kind, sender, payload in self.inbox.take():
+                if kind == "state":
+                    node.receive_state(sender, payload, t)
+                elif kind == "meas":
+                    node.receive_meas(payload, t)
+                else:
+                    node.receive_ref(payload, t)
+            node.deliver(t)
+            if node.meas_step < 0:
+                c["steps_without_meas"] += 1  # nothing to sense yet: publish nothing
+                return True
+            self.pub_state.put(node.sense(t, k))
+            self.pub_cmd.put(self._checked_cmd(node.act(t, k), t, k))
+            self.step = k
+            self._maybe_health(k)
+            return k < self.steps - 1
+
+        loop.run(step, stop=self.stop.event, start_ns=start_ns)
+        if self.step < self.steps - 1:
+            return self._stopped_or(EXIT_STOPPED, f"stopped at step {self.step}")
+        self.exit_reason = "done"
+        return EXIT_OK
+
+    # -- health ----------------------------------------------------------------------------
+
+    def health_counters(self) -> dict[str, int | float]:
+        node = self.node
+        channels = [*node.channels.values(), node.leader_channel]
+        counters: dict[str, Any] = {
+            **node.counters(),
+            "step": self.step,
+            "t": max(self.step, 0) * self.dt,
+            "fault_dropped": sum(ch.counters.dropped for ch in channels),
+            "inbox_dropped": self.inbox.dropped,
+            **self.counters,
+        }
+        counters["rejected_messages"] = node.rejected_total() + self.counters["unexpected_step"]
+        # The measured output (offset removed) and its stamp, for live tracking errors.
+        if node.meas_step >= 0:
+            counters["meas_t"] = node.meas_stamp
+            meas, n = node.controller.meas, self.sc.n
+            for a in range(self.sc.m):
+                counters[f"y{a}"] = meas[a * n]
+        if self.loop is not None:
+            counters.update(loop_counters(self.loop.stats))
+        return _clean_counters(counters)
+
+    def _maybe_health(self, k: int) -> None:
+        now = time.monotonic()
+        if now - self.last_health < self.opts.health_period:
+            return
+        self.last_health = now
+        self._publish_health()
+
+    def _publish_health(self) -> None:
+        payload = encode_health(
+            self.id,
+            self.health_seq.next(),
+            max(self.step, 0) * self.dt,
+            "agent",
+            self.health_counters(),
+            max(self.step, 0),
+        )
+        self.pub_health.put(payload)
+
+    def finish(self, bus: Bus, code: int) -> None:
+        if self.pub_health is not None:
+            self._publish_health()
+            time.sleep(0.05)  # let the final health leave before the session closes
+
+    def report(self) -> dict[str, Any]:
+        out = super().report()
+        out["counters"] = self.health_counters()
+        out["rejected_messages"] = out["counters"]["rejected_messages"]
+        out["loop"] = loop_counters(self.loop.stats) if self.loop is not None else {}
+        out["faults"] = self.faults.counters() if self.faults else {}
+        return out
+
+
+# -- entry points ------------------------------------------------------------------------------
+
+
+def _setup_logging(verbose: bool) -> None:
+    logging.basicConfig(
+        level=logging.INFO if verbose else logging.WARNING, format="%(name)s: %(message)s"
+    )
+
+
+def run_plant(sc: Scenario, opts: ProcessOptions) -> int:
+    return PlantProcess(sc, opts).main()
+
+
+def run_leader(sc: Scenario, opts: ProcessOptions) -> int:
+    return LeaderProcess(sc, opts).main()
+
+
+def run_agent(
+    sc: Scenario, agent_id: int, opts: ProcessOptions, faults: FaultPlan | None = None
+) -> int:
+    return AgentProcess(sc, agent_id, opts, faults).main()
+
+
+def cli_main(role: str, args: argparse.Namespace) -> int:
+    """What ``swarm plant|leader|agent`` run (tools/plant.py etc. are thin wrappers)."""
+    from .common import fault_plan, load_scenario
+
+    _setup_logging(getattr(args, "verbose", False))
+    sc = load_scenario(args)
+    opts = options_from_args(sc, args)
+    if role == "plant":
+        return run_plant(sc, opts)
+    if role == "leader":
+        return run_leader(sc, opts)
+    return run_agent(sc, args.id, opts, fault_plan(sc, args))
+
+
+def read_report(folder: Path, role: str, process_id: int) -> dict[str, Any] | None:
+    """A process's final report from ``--out`` (None if it wrote none)."""
+    try:
+        return json.loads((folder / report_name(role, process_id)).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+__all__: Sequence[str] = [
+    "ProcessOptions",
+    "Inbox",
+    "StopFlag",
+    "PlantProcess",
+    "LeaderProcess",
+    "AgentProcess",
+    "run_plant",
+    "run_leader",
+    "run_agent",
+    "trace_metrics",
+    "options_from_args",
+    "add_process_args",
+    "cli_main",
+    "read_report",
+    "EXIT_OK",
+    "EXIT_PEER_GONE",
+    "EXIT_TIMEOUT",
+    "EXIT_STOPPED",
+    "TRACE_NAME",
+]
