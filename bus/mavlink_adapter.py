@@ -443,6 +443,7 @@ class VehicleLink:
         self._ack_cond = threading.Condition()
         self._acks: dict[int, int] = {}
         self._closed = threading.Event()
+        self._greet = False
 
         device, baud = parse_connection(conn, baud)
         self._mav = mavutil.mavlink_connection(
@@ -630,11 +631,17 @@ class VehicleLink:
             self._source = "idle"
 
     def arm(self, timeout: float = 3.0) -> None:
+        """Arm the motors; raises CommandRejected / CommandTimeout saying why not."""
         self._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), "ARM", timeout)
+        with self._lock:
+            self._armed = True  # confirmed by the next HEARTBEAT
 
     def disarm(self, force: bool = False, timeout: float = 3.0) -> None:
+        """Disarm (autopilots refuse in the air unless ``force``)."""
         p2 = 21196.0 if force else 0.0
         self._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (0.0, p2), "DISARM", timeout)
+        with self._lock:
+            self._armed = False
 
     def set_mode(self, name: str, timeout: float = 3.0) -> None:
         """Switch the autopilot mode by name (``PX4_MODES`` / ``ARDUPILOT_MODES``)."""
@@ -822,6 +829,7 @@ class VehicleLink:
                 if self._sysid is None:
                     self._mav.mav.srcSystem = src
                 self._log.info("autopilot %s, system %d on %s", ap, src, self.conn_string)
+                self._greet = True  # answer at once: a UDP autopilot learns our address
             self._mode = mode_name(ap, msg.custom_mode)
             self._armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
             self._last_heartbeat = self._clock()
@@ -870,7 +878,8 @@ class VehicleLink:
         while not self._closed.is_set():
             now_mono = time.monotonic()
             try:
-                if now_mono >= next_heartbeat:
+                if now_mono >= next_heartbeat or self._greet:
+                    self._greet = False
                     next_heartbeat = now_mono + 1.0
                     with self._send_lock:
                         self._mav.mav.heartbeat_send(
@@ -906,7 +915,8 @@ class VehicleLink:
             local = self._local
             have_origin = self._vframe is not None
         stale = local is None or self._clock() - local[2] > 2.0
-        if stale and now_mono - self._last_rate_request > 2.0:
+        first = self._last_rate_request == -math.inf
+        if first or (stale and now_mono - self._last_rate_request > 2.0):
             self._last_rate_request = now_mono
             self._background_command(
                 mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,

@@ -57,6 +57,10 @@ Behaviour copied from the real autopilots (and where the sim is simpler):
 * Unknown commands -> MAV_RESULT_UNSUPPORTED; undecodable bytes are counted.
 * In non-guided modes without RC (MANUAL, POSCTL, STABILIZE) the sim holds position.
 
+Test conveniences (not in the real SITLs): ``mute_commands`` (never answer these
+command ids, to test ACK timeouts), ``announce_origin=False`` (no unsolicited
+GPS_GLOBAL_ORIGIN), ``spawn_airborne_m`` (start hovering, armed, in hold).
+
 Run it as a process: ``python -m sitl.vehicle --autopilot px4 --instance 0
 --home 47.397742,8.545594,488``; it prints one JSON line with its connection
 string when its socket is up and exits cleanly on SIGTERM/SIGINT.
@@ -104,6 +108,7 @@ ARDUPILOT_TCP_PORT_BASE = 5760
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)
 
 FORCE_ARM_MAGIC = 21196
+BRAKE_DECEL = 2.5  # m/s^2, for the stopping point of hold modes
 _GAP_S = 0.5  # a setpoint stream with a gap longer than this has restarted
 
 # Telemetry defaults, seconds between messages (None: only on request).
@@ -190,6 +195,8 @@ class VehicleSim:
         tcp_port: int | None = None,
         mute_commands: Iterable[int] = (),
         announce_origin: bool = True,
+        land_disarm_s: float = 1.0,
+        spawn_airborne_m: float | None = None,
     ) -> None:
         if autopilot not in ("px4", "ardupilot"):
             raise ValueError(f"autopilot must be 'px4' or 'ardupilot', got {autopilot!r}")
@@ -235,10 +242,10 @@ class VehicleSim:
         self._armed_landed_since = 0.0
         self._touchdown_since: float | None = None
         self._mode = "AUTO.LOITER" if autopilot == "px4" else "STABILIZE"
+        self.land_disarm_s = land_disarm_s
         self._takeoff_d: float | None = None
         self._hold_point: np.ndarray | None = None
         self._land_xy: np.ndarray | None = None
-        self._sp_times: collections.deque[float] = collections.deque(maxlen=64)
         self._stream_start = -math.inf
         self._last_sp_time = -math.inf
         self._guided_update = -math.inf
@@ -254,6 +261,12 @@ class VehicleSim:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        if spawn_airborne_m is not None:
+            # Test convenience: hovering, armed, in the autopilot's hold mode.
+            self._x = hover_state(home_ned - np.array([0.0, 0.0, spawn_airborne_m]))
+            self._armed = True
+            self._landed = False
+            self._set_mode("AUTO.LOITER" if autopilot == "px4" else "LOITER")
 
         self._mav = mavlink.MAVLink(_Writer(self), srcSystem=self.sysid, srcComponent=self.compid)
         self._mav.robust_parsing = True
@@ -395,13 +408,13 @@ class VehicleSim:
             if self._mode in ("AUTO.LAND", "LAND"):
                 if self._touchdown_since is None:
                     self._touchdown_since = t
-                elif t - self._touchdown_since > 1.0:
+                elif t - self._touchdown_since > self.land_disarm_s:
                     self._disarm("landed")
             elif not self._may_lift and t - self._armed_landed_since > self.auto_disarm_s:
                 self._disarm("auto-disarm: no take-off")
         else:
             self._touchdown_since = None
-        if self._takeoff_d is not None and x[2] <= self._takeoff_d + 0.1:
+        if self._takeoff_d is not None and x[2] <= self._takeoff_d + 0.1 and abs(x[5]) < 0.3:
             point = np.array([x[0], x[1], self._takeoff_d])
             self._takeoff_d = None
             self._ctrl.set_climb_limit(None)
@@ -428,7 +441,7 @@ class VehicleSim:
             self.counters["guided_timeouts"] += 1
             pos = self._guided_target[0]
             if pos is None:
-                pos = self._x[0:3].copy()
+                pos = self._stopping_point()
             self._ctrl.set_target(pos=pos, vel=np.zeros(3))
 
     # ------------------------------------------------------------------ modes
@@ -437,14 +450,14 @@ class VehicleSim:
         self._mode = name
         self._ctrl.reset()
         if name in ("AUTO.LOITER", "POSCTL", "MANUAL", "LOITER", "BRAKE", "STABILIZE"):
-            self._hold_point = x[0:3].copy() if hold_at is None else hold_at
+            self._hold_point = self._stopping_point() if hold_at is None else hold_at
             self._ctrl.set_target(pos=self._hold_point, vel=np.zeros(3))
             self._may_lift = False
         elif name in ("AUTO.LAND", "LAND"):
             self._land_xy = x[0:2].copy()
             self._may_lift = False
         elif name == "GUIDED":
-            self._hold_point = x[0:3].copy()
+            self._hold_point = self._stopping_point()
             self._guided_target = (self._hold_point, None, None)
             self._ctrl.set_target(pos=self._hold_point, vel=np.zeros(3))
             self._guided_timed_out = False
@@ -454,6 +467,14 @@ class VehicleSim:
             if sp is not None:
                 self._ctrl.set_target(sp.pos, sp.vel, sp.acc)
             self._may_lift = True
+
+    def _stopping_point(self) -> np.ndarray:
+        """Where the vehicle comes to rest braking at BRAKE_DECEL (PX4 Hold, Copter BRAKE)."""
+        x = self._x
+        v = x[3:6]
+        if self._landed:
+            return x[0:3].copy()
+        return x[0:3] + v * (np.linalg.norm(v) / (2.0 * BRAKE_DECEL))
 
     def _arm(self, force: bool) -> tuple[int, str]:
         if self._armed:

@@ -206,14 +206,21 @@ class PositionController:
             vel_sp[0:2] += g.kp_xy * err[0:2]
             vel_sp[2] += g.kp_z * err[2]
         h = math.hypot(vel_sp[0], vel_sp[1])
-        if h > g.max_speed_xy:
+        xy_limited = h > g.max_speed_xy
+        if xy_limited:
             vel_sp[0:2] *= g.max_speed_xy / h
+        z_limited = not (-self._up_limit <= vel_sp[2] <= g.max_speed_down)
         vel_sp[2] = min(max(vel_sp[2], -self._up_limit), g.max_speed_down)
         self._vel_sp = vel_sp
         verr = vel_sp - v
         kv = np.array([g.kv_xy, g.kv_xy, g.kv_z])
         ki = np.array([g.ki_xy, g.ki_xy, g.ki_z])
-        self._integral = np.clip(self._integral + ki * verr * dt, -g.max_integral, g.max_integral)
+        # Anti-windup: no integration on axes whose velocity setpoint hit a speed limit, so
+        # take-off and long moves do not wind up the integrator and overshoot.
+        free = np.array([not xy_limited, not xy_limited, not z_limited])
+        self._integral = np.clip(
+            self._integral + free * ki * verr * dt, -g.max_integral, g.max_integral
+        )
         acc = acc_ff + kv * verr + self._integral
         h = math.hypot(acc[0], acc[1])
         if h > g.max_accel_xy:

@@ -42,9 +42,7 @@ def test_ecef_of_known_points() -> None:
     assert pole[2] == pytest.approx(6356752.314245, abs=1e-3)
 
 
-@given(
-    st.floats(-80.0, 80.0), st.floats(-179.9, 179.9), st.floats(-400.0, 9000.0, allow_nan=False)
-)
+@given(st.floats(-80.0, 80.0), st.floats(-179.9, 179.9), st.floats(-400.0, 9000.0, allow_nan=False))
 def test_geodetic_ecef_round_trip(lat: float, lon: float, alt: float) -> None:
     g = ecef_to_geodetic(geodetic_to_ecef(Geodetic(lat, lon, alt)))
     assert g.lat_deg == pytest.approx(lat, abs=1e-9)
