@@ -195,6 +195,7 @@ def test_a_law_producing_a_non_finite_u_outputs_u_safe_and_recovers(attr, value)
 @pytest.mark.xfail(
     reason="BarrierConsensusLaw.update divides by deg * g in plain Python floats: g(x) = 0 "
     "raises ZeroDivisionError out of act() instead of a counted numeric fault",
+    raises=ZeroDivisionError,
     strict=True,
 )
 def test_a_model_with_g_zero_is_a_counted_fault_not_an_exception():

@@ -252,7 +252,9 @@ def test_parameter_error_is_a_value_error():
 
 
 @pytest.mark.xfail(
-    reason="ControllerParams(n=0) reaches beta[-1] on an empty tuple: IndexError", strict=True
+    reason="ControllerParams(n=0) reaches beta[-1] on an empty tuple: IndexError",
+    raises=IndexError,
+    strict=True,
 )
 def test_direct_construction_with_order_zero_is_a_parameter_error():
     with pytest.raises(ParameterError):
