@@ -446,14 +446,21 @@ class VehicleLink:
         self._greet = False
 
         device, baud = parse_connection(conn, baud)
-        self._mav = mavutil.mavlink_connection(
-            device,
-            baud=baud,
-            source_system=sysid if sysid is not None else 1,
-            source_component=compid,
-            dialect="ardupilotmega",
-            autoreconnect=device.startswith("tcp:"),
-        )
+        try:
+            self._mav = mavutil.mavlink_connection(
+                device,
+                baud=baud,
+                source_system=sysid if sysid is not None else 1,
+                source_component=compid,
+                dialect="ardupilotmega",
+                autoreconnect=device.startswith("tcp:"),
+            )
+        except ImportError as exc:  # pymavlink imports pyserial only for serial ports
+            raise VehicleLinkError(
+                f"cannot open MAVLink connection {conn!r}: serial ports need pyserial ({exc})"
+            ) from exc
+        except (OSError, ValueError) as exc:
+            raise VehicleLinkError(f"cannot open MAVLink connection {conn!r}: {exc}") from exc
         self._rx = threading.Thread(target=self._rx_loop, name="mavlink-rx", daemon=True)
         self._tx = threading.Thread(target=self._tx_loop, name="mavlink-tx", daemon=True)
         self._rx.start()
@@ -697,8 +704,13 @@ class VehicleLink:
         if self.state() is None:
             raise VehicleLinkError("cannot start offboard: no vehicle position yet")
         if ap == "px4":
+            sent = self.counters["setpoints_sent"]
             self.hold("pre-streaming setpoints before OFFBOARD")
-            time.sleep(self.prestream_s)
+            self._wait(lambda: self.counters["setpoints_sent"] > sent, timeout)
+            if self.counters["setpoints_sent"] == sent:
+                raise VehicleLinkError("cannot start offboard: no setpoint could be streamed")
+            # PX4 wants the stream to have lasted prestream_s; margin for tick phase.
+            time.sleep(self.prestream_s + 2.0 / self.rate_hz)
             self.set_mode("OFFBOARD", timeout)
         else:
             self.set_mode("GUIDED", timeout)

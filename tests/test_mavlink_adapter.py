@@ -227,6 +227,11 @@ def test_no_autopilot_is_a_clear_error() -> None:
             link.arm()
 
 
+def test_unopenable_connection_is_a_clear_error() -> None:
+    with pytest.raises(VehicleLinkError, match="cannot open MAVLink connection"):
+        VehicleLink("/dev/no-such-tty-for-swarm-tests:57600", FRAME)
+
+
 def test_px4_offboard_needs_a_setpoint_stream_first(make) -> None:
     sim, link = make("px4")
     link.wait_ready(5.0)
