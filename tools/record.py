@@ -49,6 +49,8 @@ METADATA_NAME = "swarm.recording"
 COUNTERS_NAME = "swarm.recorder.counters"
 
 _STOP = object()
+SWITCH_INTERVAL_S = 2e-4
+YIELD_EVERY = 32  # messages (about 1 ms of work) the writer writes between GIL hand-overs
 
 
 # -- JSON Schemas -----------------------------------------------------------------------
@@ -232,6 +234,11 @@ class Recorder:
         }
         meta.update(metadata or {})
         self._writer.add_metadata(METADATA_NAME, {k: _meta_str(v) for k, v in meta.items()})
+        self._parsers = {
+            KIND_REF: (self.decoder.parse_ref, _VECTOR_JSON % "y"),
+            KIND_MEAS: (self.decoder.parse_meas, _VECTOR_JSON % "x"),
+            KIND_CMD: (self.decoder.parse_cmd, _VECTOR_JSON % "u"),
+        }
         self._schemas = message_schemas(n, m)
         self._schema_ids: dict[str, int] = {}
         self._channels: dict[str, tuple[int, str | None, int]] = {}  # key -> (channel, kind, id)
@@ -266,10 +273,17 @@ class Recorder:
 
     def _write_loop(self) -> None:
         get = self._queue.get
+        done = 0
         while True:
             item = get()
             if item is _STOP:
                 return
+            done += 1
+            if done % YIELD_EVERY == 0:
+                # Hand the GIL to Zenoh's receive threads now rather than after the 5 ms
+                # switch interval: a receive thread stalled that long backs the link up and
+                # the swarm's drop-on-congestion publishers start dropping.
+                time.sleep(0)
             try:
                 self._write(*item)
             except Exception as exc:  # a bad write must not stop the recording
@@ -310,57 +324,23 @@ class Recorder:
             self._writer.add_message(cid, log_ns, _json(body), log_ns)
             return
         cid, kind, ident = self._channel(key)
-        body = self._decode(kind, ident, payload) if kind is not None else None
-        if body is None:
+        decoded = self._decode(kind, ident, payload) if kind is not None else None
+        if decoded is None:
             self._reject(key, payload, log_ns, "key" if kind is None else None)
             return
-        stamp_ns = int(body["stamp"] * 1e9)
-        self._writer.add_message(cid, log_ns, _json(body), max(stamp_ns, 0), body["seq"] & _U32)
+        seq, stamp, data = decoded
+        self._writer.add_message(cid, log_ns, data, max(int(stamp * 1e9), 0), seq & _U32)
         self.written += 1
         self.by_kind[kind] += 1
 
-    def _decode(self, kind: str, ident: int, payload: bytes) -> dict[str, Any] | None:
+    def _decode(self, kind: str, ident: int, payload: bytes) -> tuple[int, float, bytes] | None:
+        """``(seq, stamp, JSON bytes)`` of a valid payload, else None (the decoder counts why)."""
         d = self.decoder
-        if kind == KIND_STATE:
-            f = d.parse_state(payload, ident)
-            return (
-                None
-                if f is None
-                else {
-                    "sender": ident,
-                    "seq": f[0],
-                    "stamp": f[1],
-                    "step": f[2],
-                    "x": f[3],
-                    "nu": f[4],
-                }
-            )
-        if kind == KIND_REF:
-            f = d.parse_ref(payload, ident)
-            return (
-                None
-                if f is None
-                else {"sender": ident, "seq": f[0], "stamp": f[1], "step": f[2], "y": f[3]}
-            )
-        if kind == KIND_MEAS:
-            f = d.parse_meas(payload, ident)
-            return (
-                None
-                if f is None
-                else {"sender": ident, "seq": f[0], "stamp": f[1], "step": f[2], "x": f[3]}
-            )
-        if kind == KIND_CMD:
-            f = d.parse_cmd(payload, ident)
-            return (
-                None
-                if f is None
-                else {"sender": ident, "seq": f[0], "stamp": f[1], "step": f[2], "u": f[3]}
-            )
-        h = d.decode_health(payload, ident)
-        return (
-            None
-            if h is None
-            else {
+        if kind == KIND_HEALTH:
+            h = d.decode_health(payload, ident)
+            if h is None:
+                return None
+            body = {
                 "sender": ident,
                 "seq": h.seq,
                 "stamp": h.stamp,
@@ -368,7 +348,28 @@ class Recorder:
                 "role": h.role,
                 "counters": h.counters,
             }
-        )
+            return h.seq, h.stamp, _json(body)
+        if kind == KIND_STATE:
+            f = d.parse_state(payload, ident)
+            if f is None:
+                return None
+            # Finite floats (the decoder checked) print as valid JSON with repr, faster
+            # than json.dumps on this 10 kHz path.
+            text = _STATE_JSON % (
+                ident,
+                f[0],
+                f[1],
+                f[2],
+                ",".join(map(repr, f[3])),
+                ",".join(map(repr, f[4])),
+            )
+            return f[0], f[1], text.encode()
+        parse, template = self._parsers[kind]
+        f = parse(payload, ident)
+        if f is None:
+            return None
+        text = template % (ident, f[0], f[1], f[2], ",".join(map(repr, f[3])))
+        return f[0], f[1], text.encode()
 
     def _reject(self, key: str, payload: bytes, log_ns: int, reason: str | None) -> None:
         if reason is None:  # the decoder counted it: find which counter moved
@@ -452,6 +453,8 @@ class Recorder:
 
 
 _U32 = 0xFFFFFFFF
+_STATE_JSON = '{"sender":%d,"seq":%d,"stamp":%r,"step":%d,"x":[%s],"nu":[%s]}'
+_VECTOR_JSON = '{"sender":%%d,"seq":%%d,"stamp":%%r,"step":%%d,"%s":[%%s]}'
 _dumps = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
 
 
@@ -699,6 +702,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
+    # This process only receives and writes: switch threads often so Zenoh's receive
+    # threads never wait long for the GIL behind the writer thread.
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     sc = load_scenario(args)
     ns = keys.validate_ns(args.ns or sc.bus.get("ns", keys.DEFAULT_NS))
     folder = out_dir(args.out)
