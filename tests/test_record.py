@@ -344,6 +344,32 @@ def test_swarm_record_stops_when_the_plant_leaves_and_reads_back_as_a_trace(tmp_
     np.testing.assert_array_equal(back.u, trace.u)
 
 
+def test_swarm_record_flushes_a_valid_file_on_sigterm(tmp_path):
+    import signal
+
+    out = tmp_path / "rec"
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    recorder = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "record", "paper_case1", "--out", str(out), "--ns", NS],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+        env=env,
+    )
+    try:
+        # The file exists once the recorder runs (its signal handlers are installed first).
+        assert wait_until(lambda: (out / "run.mcap").exists()), recorder.stderr
+        recorder.send_signal(signal.SIGTERM)
+        _, err = recorder.communicate(timeout=WAIT)
+    finally:
+        recorder.kill()
+    assert recorder.returncode == 0, err
+    assert json.loads((out / "record.json").read_text())["stopped_by"] == "SIGTERM"
+    summary, _, metadata = read_mcap(out / "run.mcap")  # has its summary: finished cleanly
+    assert summary is not None and json.loads(metadata["swarm.recording"]["overrides"]) == []
+
+
 # -- without a network: offer() directly -----------------------------------------------------
 
 
