@@ -576,7 +576,12 @@ class VehicleLink:
 
     # ------------------------------------------------------------------ commanding
     def send_consensus(self, u_enu: Sequence[float], now: float | None = None) -> bool:
-        """Fly the consensus output: commanded acceleration (ENU, m/s^2). False if refused."""
+        """Fly the consensus output: commanded acceleration (ENU, m/s^2). False if refused.
+
+        ``now`` (default: ``clock()``) stamps the command for the feed watchdog; it must
+        be in the link's ``clock`` time base. The setpoint itself is rebuilt at every
+        streaming tick from this u and the freshest vehicle state.
+        """
         u = np.asarray(u_enu, dtype=float)
         if u.shape != (3,):
             self.counters["invalid_input"] += 1

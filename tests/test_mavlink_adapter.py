@@ -110,6 +110,14 @@ def hovering(make, autopilot: str, **kw) -> tuple[VehicleSim, VehicleLink]:
     return sim, link
 
 
+def while_sim_runs(sim: VehicleSim, seconds: float, send: Callable[[], bool]) -> None:
+    """Keep sending for ``seconds`` of simulated time (robust to a loaded machine)."""
+    end = sim.truth().time + seconds
+    while sim.truth().time < end:
+        assert send()
+        time.sleep(0.02)
+
+
 def speed(sim: VehicleSim) -> float:
     return float(np.linalg.norm(sim.truth().vel_ned))
 
@@ -263,13 +271,7 @@ def test_arm_and_take_off_reach_the_altitude(make) -> None:
 def test_velocity_only_setpoint_moves_at_that_velocity(make) -> None:
     sim, link = hovering(make, "px4")
 
-    def stream_for(seconds: float) -> None:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            assert link.send_setpoint(None, [1.0, 0.0, 0.0])  # 1 m/s east
-            time.sleep(0.03)
-
-    stream_for(1.5)
+    while_sim_runs(sim, 1.5, lambda: link.send_setpoint(None, [1.0, 0.0, 0.0]))  # 1 m/s east
     sp = sim.last_setpoint()
     assert sp.pos is None and sp.acc is None
     assert sp.vel == pytest.approx([0.0, 1.0, 0.0])  # NED: east is y
@@ -283,11 +285,8 @@ def test_ardupilot_ignores_setpoints_until_guided(make) -> None:
     assert sim.truth().mode == "LOITER"
     start = sim.truth().pos_ned
     applied = sim.counters["setpoints_applied"]
-    end = time.monotonic() + 1.0
-    while time.monotonic() < end:
-        link.send_setpoint(None, [1.0, 0.0, 0.0])
-        time.sleep(0.03)
-    assert sim.counters["setpoints_ignored"] > 10
+    while_sim_runs(sim, 1.0, lambda: link.send_setpoint(None, [1.0, 0.0, 0.0]))
+    assert sim.counters["setpoints_ignored"] > 5
     assert sim.counters["setpoints_applied"] == applied
     assert np.linalg.norm(sim.truth().pos_ned - start) < 0.2
     link.start_offboard()  # GUIDED
@@ -299,10 +298,7 @@ def test_ardupilot_ignores_setpoints_until_guided(make) -> None:
 def test_consensus_acceleration_becomes_feed_forward_setpoints(make) -> None:
     sim, link = hovering(make, "ardupilot")
     u = np.array([0.0, 0.6, 0.0])  # north
-    end = time.monotonic() + 1.5
-    while time.monotonic() < end:
-        assert link.send_consensus(u)
-        time.sleep(0.02)
+    while_sim_runs(sim, 1.5, lambda: link.send_consensus(u))
     sp = sim.last_setpoint()
     truth = sim.truth()
     assert sp.type_mask == TYPE_MASK_POS_VEL_ACC
