@@ -79,6 +79,8 @@ from sitl.simulator import Trace
 log = logging.getLogger("swarm.process")
 
 MODES = ("lockstep", "realtime")
+# The scenario's [bus] table: defaults under the CLI flags of every process and of swarm run.
+BUS_KEYS = ("listen", "connect", "ns", "mode")
 CLOCKS = ("monotonic", "realtime")
 EXIT_OK = 0
 EXIT_PEER_GONE = 3  # a part this process depends on went away (a consequence, not a cause)
@@ -159,6 +161,9 @@ def parse_t0(text: str | None) -> tuple[int | None, bool]:
 def options_from_args(sc: Scenario, args: argparse.Namespace) -> ProcessOptions:
     """CLI flags first, then the scenario's ``[bus]`` table (listen, connect, ns, mode)."""
     table = sc.bus
+    unknown = sorted(set(table) - set(BUS_KEYS))
+    if unknown:
+        raise ValueError(f"bus: unknown key(s) {unknown}; known: {sorted(BUS_KEYS)}")
     mode = args.mode or table.get("mode", "lockstep")
     if mode not in MODES:
         raise ValueError(f"mode {mode!r}: must be one of {MODES} (--mode or bus.mode)")
@@ -913,7 +918,8 @@ class LeaderProcess(_Part):
             return k < self.steps - 1
 
         loop.run(step, stop=self.stop.event, start_ns=start_ns)
-        if self.step < self.steps - 1:
+        # The loop ends at the last step (which an overrun may have skipped) or on a stop.
+        if self.stop.is_set() and self.step < self.steps - 1:
             return self._stopped_or(EXIT_STOPPED, f"stopped at step {self.step}")
         self.exit_reason = "done"
         return EXIT_OK
@@ -1162,7 +1168,8 @@ class AgentProcess(_Part):
             return k < self.steps - 1
 
         loop.run(step, stop=self.stop.event, start_ns=start_ns)
-        if self.step < self.steps - 1:
+        # The loop ends at the last step (which an overrun may have skipped) or on a stop.
+        if self.stop.is_set() and self.step < self.steps - 1:
             return self._stopped_or(EXIT_STOPPED, f"stopped at step {self.step}")
         self.exit_reason = "done"
         return EXIT_OK
@@ -1288,4 +1295,7 @@ __all__: Sequence[str] = [
     "EXIT_TIMEOUT",
     "EXIT_STOPPED",
     "TRACE_NAME",
+    "BUS_KEYS",
+    "MODES",
+    "PARENT_ENV",
 ]

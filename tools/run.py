@@ -1,0 +1,598 @@
+"""``swarm run SCENARIO --out DIR``: the whole SITL swarm, one OS process per part, supervised.
+
+Starts the recorder (if ``swarm record`` exists), the plant, the leader and every
+agent as separate processes (``python -m tools.cli ROLE ...``), each in its own
+process group with its log in DIR/logs/. The launcher's own Zenoh session listens
+at ``--listen`` (default tcp/127.0.0.1:7447, a free port if that one is taken):
+every part connects there and the peers mesh by gossip; outside sessions (e.g.
+``swarm record`` on another terminal) join at the same endpoint.
+
+Writes DIR/processes.json ([{role, id, pid}]) once the processes are started
+and again when all are up; shows live progress (simulated time, worst current
+tracking error, overruns, dropped messages) from the agents' health messages;
+stops everything on Ctrl-C or when a part fails (SIGTERM to each process group,
+SIGKILL after ``--grace`` seconds), naming the part and its exit status; and
+writes DIR/metrics.json: the keys of ``swarm sim`` computed from the plant's
+true states (DIR/trace.npz) plus per-agent ``overruns``, ``loop_jitter_us_p99``,
+``rejected_messages`` (in ``agents`` order) and ``processes``.
+
+Realtime: once every part is up the launcher picks t0 = now + ``--start-delay``
+on the monotonic clock and hands it to each process on its stdin.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import logging
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from bus import keys
+from bus.codec import Decoder
+from bus.transport import Bus, make_config
+from sitl.scenario import Scenario
+from sitl.simulator import Trace
+
+from .common import (
+    Progress,
+    add_fault_args,
+    add_scenario_args,
+    fmt,
+    load_scenario,
+    metrics_table,
+    out_dir,
+    write_json,
+)
+from .processes import (
+    BUS_KEYS,
+    EXIT_PEER_GONE,
+    MODES,
+    PARENT_ENV,
+    TRACE_NAME,
+    StopFlag,
+    read_report,
+    trace_metrics,
+)
+
+log = logging.getLogger("swarm.run")
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+_POLL_S = 0.1
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run a SITL swarm: one process per part over Zenoh",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_scenario_args(p)
+    add_fault_args(p)
+    p.add_argument("--out", required=True, help="folder for metrics.json, trace.npz, logs/")
+    p.add_argument("--mode", choices=MODES, default=None, help="lockstep (default) or realtime")
+    p.add_argument(
+        "--listen",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"where outside Zenoh sessions join (default {DEFAULT_LISTEN}, or a "
+        "free port if it is taken)",
+    )
+    p.add_argument("--ns", default=None, help="key namespace (default: the scenario's, or swarm)")
+    p.add_argument("--no-record", action="store_true", help="do not start the recorder")
+    p.add_argument(
+        "--startup-timeout", type=float, default=60.0, help="seconds for every part to come up"
+    )
+    p.add_argument(
+        "--step-timeout",
+        type=float,
+        default=10.0,
+        help="lockstep: seconds a part waits for one step's messages",
+    )
+    p.add_argument(
+        "--grace",
+        type=float,
+        default=5.0,
+        help="seconds between SIGTERM and SIGKILL when stopping the parts",
+    )
+    p.add_argument(
+        "--start-delay",
+        type=float,
+        default=0.5,
+        help="realtime: seconds from 'everyone is up' to t0",
+    )
+    p.add_argument("--json", action="store_true", help="print metrics.json instead of the table")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.set_defaults(func=run)
+
+
+# -- endpoints ---------------------------------------------------------------------------------
+
+
+def split_endpoint(endpoint: str) -> tuple[str, str, int]:
+    """``tcp/127.0.0.1:7447`` -> ("tcp", "127.0.0.1", 7447)."""
+    proto, sep, rest = endpoint.partition("/")
+    host, colon, port = rest.rpartition(":")
+    if not sep or not colon or not port.isdigit() or not host:
+        raise ValueError(f"--listen {endpoint!r}: expected PROTO/HOST:PORT, e.g. {DEFAULT_LISTEN}")
+    return proto, host.strip("[]"), int(port)
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def port_is_free(host: str, port: int) -> bool:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def _endpoint(proto: str, host: str, port: int) -> str:
+    return f"{proto}/[{host}]:{port}" if ":" in host else f"{proto}/{host}:{port}"
+
+
+# -- parts -------------------------------------------------------------------------------------
+
+
+@dataclass
+class Part:
+    role: str
+    id: int
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen | None = None
+    exit_code: int | None = None
+    stopped_by_us: bool = False
+    log_file: IO[bytes] | None = field(default=None, repr=False)
+
+    @property
+    def name(self) -> str:
+        return f"agent {self.id}" if self.role == "agent" else self.role
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid if self.proc is not None else -1
+
+    def describe_exit(self) -> str:
+        code = self.exit_code
+        if code is None:
+            return "still running"
+        if code < 0:
+            try:
+                return f"was killed by {signal.Signals(-code).name}"
+            except ValueError:
+                return f"was killed by signal {-code}"
+        return f"exited with status {code}"
+
+    def log_tail(self, lines: int = 6) -> str:
+        try:
+            text = self.log_path.read_text(errors="replace").strip().splitlines()
+        except OSError:
+            return ""
+        return "\n".join(f"    {line}" for line in text[-lines:])
+
+
+def recorder_available() -> bool:
+    try:
+        return importlib.util.find_spec("tools.record") is not None
+    except (ImportError, ValueError):
+        return False
+
+
+class Launcher:
+    """Starts, watches and stops the parts of one run (``run`` is the whole lifecycle)."""
+
+    def __init__(self, sc: Scenario, args: argparse.Namespace) -> None:
+        self.sc = sc
+        self.args = args
+        self.out = out_dir(args.out)
+        self.logs = out_dir(self.out / "logs")
+        self.mode = args.mode or sc.bus.get("mode", "lockstep")
+        if self.mode not in MODES:
+            raise ValueError(f"mode {self.mode!r}: must be one of {MODES} (--mode or bus.mode)")
+        unknown = sorted(set(sc.bus) - set(BUS_KEYS))
+        if unknown:
+            raise ValueError(f"bus: unknown key(s) {unknown}; known: {sorted(BUS_KEYS)}")
+        self.ns = keys.validate_ns(args.ns or sc.bus.get("ns", keys.DEFAULT_NS))
+        self.parts: list[Part] = []
+        self.health: dict[int, dict[str, Any]] = {}
+        self.health_decoder = Decoder(sc.n, sc.m)
+        self.leader_ref = sc.leader()
+        self.stop = StopFlag()
+        self.listen = ""
+        self.recorder = False
+
+    # -- command lines -------------------------------------------------------------------------
+
+    def _common_args(self, child_listen: list[str]) -> list[str]:
+        a = self.args
+        argv = [a.scenario]
+        for expr in a.overrides:
+            argv += ["--set", expr]
+        argv += [
+            "--mode",
+            self.mode,
+            "--ns",
+            self.ns,
+            "--connect",
+            self.listen,
+            "--out",
+            str(self.out),
+            "--startup-timeout",
+            str(a.startup_timeout),
+            "--step-timeout",
+            str(a.step_timeout),
+        ]
+        for ep in child_listen:
+            argv += ["--listen", ep]
+        if self.mode == "realtime":
+            argv += ["--t0", "-"]
+        if self.recorder:
+            argv += ["--wait-for", "recorder"]
+        return argv
+
+    def _fault_args(self) -> list[str]:
+        a, argv = self.args, []
+        for flag, value in (("--latency", a.latency), ("--jitter", a.jitter), ("--loss", a.loss)):
+            if value is not None:
+                argv += [flag, str(value)]
+        return argv + ["--jitter-model", a.jitter_model, "--seed", str(a.seed)]
+
+    def build_parts(self) -> None:
+        proto, host, _port = split_endpoint(self.listen)
+        loopback = host in ("127.0.0.1", "localhost", "::1")
+        child_listen = [] if loopback else [_endpoint(proto, host, 0)]
+        py = [sys.executable, "-m", "tools.cli"]
+        common = self._common_args(child_listen)
+        if self.recorder:
+            rec = [*py, "record", self.args.scenario]
+            for expr in self.args.overrides:
+                rec += ["--set", expr]
+            rec += ["--out", str(self.out), "--connect", self.listen, "--ns", self.ns]
+            for ep in child_listen:
+                rec += ["--listen", ep]
+            self.parts.append(Part("recorder", 0, rec, self.logs / "recorder.log"))
+        self.parts.append(Part("plant", 0, [*py, "plant", *common], self.logs / "plant.log"))
+        self.parts.append(Part("leader", 0, [*py, "leader", *common], self.logs / "leader.log"))
+        for i in self.sc.agent_ids:
+            argv = [*py, "agent", *common, "--id", str(i), *self._fault_args()]
+            self.parts.append(Part("agent", i, argv, self.logs / f"agent-{i}.log"))
+
+    # -- lifecycle -----------------------------------------------------------------------------
+
+    def open_bus(self) -> Bus:
+        """The launcher's session at --listen (the swarm's entry point)."""
+        requested = self.args.listen or self.sc.bus.get("listen")
+        if isinstance(requested, list):
+            requested = requested[0] if requested else None
+        endpoint = requested or DEFAULT_LISTEN
+        proto, host, port = split_endpoint(endpoint)
+        if requested is None and not port_is_free(host, port):
+            port = free_port(host)
+            fallback = _endpoint(proto, host, port)
+            print(
+                f"swarm run: {endpoint} is taken; listening on {fallback} instead", file=sys.stderr
+            )
+            endpoint = fallback
+        self.listen = endpoint
+        bus = Bus(make_config(listen=[endpoint]), ns=self.ns)
+        try:
+            bus.open()
+        except Exception as exc:  # zenoh.ZError
+            raise ValueError(f"cannot listen on {endpoint}: {exc}") from exc
+        return bus
+
+    def spawn(self) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())})
+        stdin = subprocess.PIPE if self.mode == "realtime" else subprocess.DEVNULL
+        for part in self.parts:
+            part.log_file = open(part.log_path, "wb")  # noqa: SIM115 - closed in reap()
+            part.proc = subprocess.Popen(
+                part.argv,
+                stdin=stdin if part.role != "recorder" else subprocess.DEVNULL,
+                stdout=part.log_file,
+                stderr=subprocess.STDOUT,
+                env=env,
+                start_new_session=True,
+            )
+        self.write_processes()
+
+    def write_processes(self) -> None:
+        write_json(
+            self.out / "processes.json",
+            [{"role": p.role, "id": p.id, "pid": p.pid} for p in self.parts],
+        )
+
+    def poll(self) -> list[Part]:
+        """Parts that exited since the last poll."""
+        ended = []
+        for part in self.parts:
+            if part.exit_code is None and part.proc is not None:
+                code = part.proc.poll()
+                if code is not None:
+                    part.exit_code = code
+                    ended.append(part)
+        return ended
+
+    def running(self) -> list[Part]:
+        return [p for p in self.parts if p.exit_code is None]
+
+    def stop_all(self, parts: list[Part] | None = None) -> None:
+        """SIGTERM every running part's process group, SIGKILL what is left after the grace."""
+        targets = [
+            p for p in (parts if parts is not None else self.running()) if p.exit_code is None
+        ]
+        for part in targets:
+            part.stopped_by_us = True
+            _signal_group(part.pid, signal.SIGTERM)
+        deadline = time.monotonic() + self.args.grace
+        while any(p.exit_code is None for p in targets) and time.monotonic() < deadline:
+            time.sleep(0.05)
+            self.poll()
+        for part in targets:
+            if part.exit_code is None:
+                log.warning(
+                    "%s (pid %d) ignored SIGTERM for %.1f s: SIGKILL",
+                    part.name,
+                    part.pid,
+                    self.args.grace,
+                )
+                _signal_group(part.pid, signal.SIGKILL)
+        for part in targets:
+            if part.proc is not None and part.exit_code is None:
+                part.exit_code = part.proc.wait()
+            # Anything else left in the group (a grandchild) goes too.
+            _signal_group(part.pid, signal.SIGKILL)
+
+    def reap(self) -> None:
+        for part in self.parts:
+            if part.proc is not None and part.exit_code is None:
+                part.exit_code = part.proc.wait()
+            if part.log_file is not None:
+                part.log_file.close()
+                part.log_file = None
+
+    # -- health and progress -------------------------------------------------------------------
+
+    def on_health(self, key: str, payload: bytes) -> None:
+        parsed = keys.parse(key, self.ns)
+        if parsed is None:
+            return
+        msg = self.health_decoder.decode_health(payload, parsed[1])
+        if msg is not None and msg.role == "agent":
+            self.health[parsed[1]] = msg.counters
+
+    def progress_text(self) -> tuple[float, str]:
+        sc, n, m = self.sc, self.sc.n, self.sc.m
+        if not self.health:
+            return 0.0, "waiting for health messages"
+        t = min(h.get("t", 0.0) for h in self.health.values())
+        ref = [0.0] * (m * (n + 1))
+        worst = 0.0
+        for h in self.health.values():
+            if "meas_t" not in h:
+                continue
+            self.leader_ref.derivatives(float(h["meas_t"]), ref)
+            err = math.sqrt(sum((h.get(f"y{a}", 0.0) - ref[a * (n + 1)]) ** 2 for a in range(m)))
+            worst = max(worst, err)
+        overruns = sum(int(h.get("overruns", 0)) for h in self.health.values())
+        dropped = sum(
+            int(h.get("rejected_messages", 0))
+            + int(h.get("fault_dropped", 0))
+            + int(h.get("inbox_dropped", 0))
+            for h in self.health.values()
+        )
+        return t, (
+            f"t={t:6.3f}s  worst |y-y0|={fmt(worst)}  overruns={overruns}  "
+            f"dropped={dropped}  ({len(self.health)}/{len(sc.agent_ids)} agents)"
+        )
+
+    # -- the run -------------------------------------------------------------------------------
+
+    def run(self) -> int:
+        self.recorder = not self.args.no_record and recorder_available()
+        if not self.args.no_record and not self.recorder:
+            print(
+                "swarm run: warning: no `swarm record` (tools/record.py): not recording",
+                file=sys.stderr,
+            )
+        with self.stop, self.open_bus() as bus:
+            bus.subscribe(keys.all_agent_health(self.ns), self.on_health)
+            watcher = bus.watch_liveliness()
+            self.build_parts()
+            try:
+                self.spawn()
+                code = self.supervise(watcher)
+            except BaseException:
+                self.stop_all()
+                raise
+            finally:
+                self.reap()
+        self.write_processes()
+        if code == 0:
+            return self.finish()
+        return code
+
+    def supervise(self, watcher: Any) -> int:
+        sc, args = self.sc, self.args
+        started = time.monotonic()
+        up = False
+        plant_done = False
+        plant_done_at = 0.0
+        progress = None if (args.quiet or args.json) else Progress(f"run {sc.name} ({self.mode})")
+        expected = [(p.role, p.id) for p in self.parts]
+        while True:
+            self.poll()
+            failed = [p for p in self.parts if p.exit_code not in (None, 0) and not p.stopped_by_us]
+            if failed:
+                if progress is not None:
+                    progress.done()
+                return self.fail(failed)
+            if self.stop.is_set():
+                if progress is not None:
+                    progress.done()
+                print(
+                    f"swarm run: {self.stop.signal_name or 'interrupted'}: stopping every part",
+                    file=sys.stderr,
+                )
+                self.stop_all()
+                return 130
+            if not up:
+                alive = watcher.alive()
+                missing = [
+                    p for p in self.parts if (p.role, p.id) not in alive and p.exit_code is None
+                ]
+                if all(r in alive or self._exited_ok(r) for r in expected) or not missing:
+                    up = True
+                    self.write_processes()
+                    if self.mode == "realtime":
+                        self.hand_over_t0()
+                elif time.monotonic() - started > args.startup_timeout:
+                    names = ", ".join(p.name for p in missing)
+                    print(
+                        f"swarm run: start-up: {names} not up after {args.startup_timeout:g} s "
+                        f"(logs in {self.logs})",
+                        file=sys.stderr,
+                    )
+                    self.stop_all()
+                    return 1
+            plant = self._part("plant")
+            if plant.exit_code == 0 and not plant_done:
+                plant_done, plant_done_at = True, time.monotonic()
+            if plant_done:
+                rest = self.running()
+                if not rest:
+                    break
+                if time.monotonic() - plant_done_at > args.grace:
+                    # The run is complete; whatever still runs (e.g. the recorder) is stopped.
+                    self.stop_all(rest)
+                    break
+            elif progress is not None and up:
+                t, text = self.progress_text()
+                progress(min(t, sc.duration), sc.duration, text)
+            time.sleep(_POLL_S)
+        if progress is not None:
+            t, text = self.progress_text()
+            progress(sc.duration, sc.duration, text)
+            progress.done()
+        late = [p for p in self.parts if p.exit_code not in (0, None) and not p.stopped_by_us]
+        if late:
+            return self.fail(late)
+        return 0
+
+    def _exited_ok(self, role_id: tuple[str, int]) -> bool:
+        return any((p.role, p.id) == role_id and p.exit_code == 0 for p in self.parts)
+
+    def _part(self, role: str, ident: int = 0) -> Part:
+        return next(p for p in self.parts if p.role == role and p.id == ident)
+
+    def hand_over_t0(self) -> None:
+        t0_ns = time.monotonic_ns() + round(self.args.start_delay * 1e9)
+        for part in self.parts:
+            if part.proc is not None and part.proc.stdin is not None:
+                try:
+                    part.proc.stdin.write(f"{t0_ns}\n".encode())
+                    part.proc.stdin.close()
+                except OSError:  # it already died; poll() will say so
+                    pass
+
+    def fail(self, failed: list[Part]) -> int:
+        # The cause first: a part that went away by itself, before those that noticed it.
+        failed.sort(key=lambda p: p.exit_code == EXIT_PEER_GONE)
+        first = failed[0]
+        self.stop_all()
+        lines = [
+            f"swarm run: {first.name} (pid {first.pid}) {first.describe_exit()}; stopped every part"
+        ]
+        tail = first.log_tail()
+        if tail:
+            lines.append(f"  last lines of {first.log_path}:\n{tail}")
+        for p in failed[1:]:
+            lines.append(f"  then {p.name} (pid {p.pid}) {p.describe_exit()}")
+        print("\n".join(lines), file=sys.stderr)
+        return 1
+
+    def finish(self) -> int:
+        sc, args = self.sc, self.args
+        trace_path = self.out / TRACE_NAME
+        try:
+            trace = Trace.load(str(trace_path))
+        except (OSError, ValueError, KeyError) as exc:
+            print(f"swarm run: the plant wrote no usable {trace_path}: {exc}", file=sys.stderr)
+            return 1
+        plant = read_report(self.out, "plant", 0) or {}
+        agents = {i: read_report(self.out, "agent", i) or {} for i in sc.agent_ids}
+        counters = {i: (r.get("counters") or self.health.get(i, {})) for i, r in agents.items()}
+        loops = {i: r.get("loop") or {} for i, r in agents.items()}
+        wall = float(plant.get("wall_s") or 0.0)
+        extra = {
+            "dt": sc.dt,
+            "wall_s": wall,
+            "realtime_factor": (trace.steps_done * sc.dt) / wall if wall > 0 else None,
+            "per_agent": {str(i): counters[i] for i in sc.agent_ids},
+            "overruns": [int(loops[i].get("overruns", 0)) for i in sc.agent_ids],
+            "loop_jitter_us_p99": [loops[i].get("loop_jitter_us_p99") for i in sc.agent_ids],
+            "rejected_messages": [
+                int(counters[i].get("rejected_messages", 0)) for i in sc.agent_ids
+            ],
+            "plant": {
+                "counters": plant.get("counters", {}),
+                "rejected_messages": plant.get("rejected_messages"),
+                "loop": plant.get("loop", {}),
+            },
+            "processes": [
+                {"role": p.role, "id": p.id, "pid": p.pid, "exit_code": p.exit_code}
+                for p in self.parts
+            ],
+            "faults": {str(i): agents[i].get("faults", {}) for i in sc.agent_ids},
+            "recorded": self.recorder,
+            "listen": self.listen,
+            "ns": self.ns,
+            "overrides": list(args.overrides),
+            "seed": args.seed,
+        }
+        metrics = trace_metrics(sc, trace, self.mode, bool(plant.get("diverged", False)), extra)
+        write_json(self.out / "metrics.json", metrics)
+        if args.json:
+            print(json.dumps(metrics, indent=2))
+        else:
+            print(metrics_table(metrics))
+            print(
+                f"overruns {metrics['overruns']}, rejected messages "
+                f"{metrics['rejected_messages']}, wall {wall:.1f} s"
+            )
+            print(f"wrote {self.out}/metrics.json, {trace_path.name}, processes.json, logs/")
+        return 0
+
+
+def _signal_group(pid: int, sig: int) -> None:
+    if pid <= 0:
+        return
+    try:
+        os.killpg(pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
+    sc = load_scenario(args)
+    return Launcher(sc, args).run()
