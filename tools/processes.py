@@ -118,6 +118,7 @@ class ProcessOptions:
     resend_after: float = 0.5
     health_period: float = 0.1
     phase_s: float = 0.0004  # realtime agents: loop offset after the plant's deadline
+    rt_priority: int | None = None  # SCHED_FIFO priority (best effort), before Zenoh's threads
     inbox_limit: int = 100_000
 
 
@@ -193,6 +194,7 @@ def options_from_args(sc: Scenario, args: argparse.Namespace) -> ProcessOptions:
         step_timeout=args.step_timeout,
         resend_after=args.resend_after,
         phase_s=ProcessOptions.phase_s if getattr(args, "phase", None) is None else args.phase,
+        rt_priority=args.rt_priority or None,
     )
 
 
@@ -431,6 +433,8 @@ class _Part:
 
     def main(self) -> int:
         die_with_parent()
+        if self.opts.rt_priority:
+            self._go_realtime(self.opts.rt_priority)
         config = make_config(listen=self.opts.listen, connect=self.opts.connect)
         code = EXIT_OK
         bus = Bus(config, ns=self.ns)
@@ -457,6 +461,22 @@ class _Part:
         if code != EXIT_OK:
             log.error("%s: exit %d: %s", self.name, code, self.exit_reason)
         return code
+
+    def _go_realtime(self, priority: int) -> None:
+        from firmware_py.realtime import try_realtime
+
+        # Before zenoh.open: threads created afterwards (Zenoh's runtimes) inherit the policy.
+        info = try_realtime(priority=priority, timer_slack_ns=1000)
+        if "reason" in info:
+            log.warning(
+                "%s: SCHED_FIFO %d not applied (%s): running %s",
+                self.name,
+                priority,
+                info["reason"],
+                info.get("sched", "as before"),
+            )
+        else:
+            log.info("%s: running SCHED_FIFO priority %d", self.name, priority)
 
     def _run(self, bus: Bus) -> int:
         if self.opts.mode == "lockstep":

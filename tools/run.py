@@ -161,6 +161,7 @@ class Part:
     proc: subprocess.Popen | None = None
     exit_code: int | None = None
     stopped_by_us: bool = False
+    cpu_s: float | None = None  # user + system CPU seconds, known once reaped
     log_file: IO[bytes] | None = field(default=None, repr=False)
 
     @property
@@ -245,6 +246,8 @@ class Launcher:
             argv += ["--listen", ep]
         if self.mode == "realtime":
             argv += ["--t0", "-"]
+            if a.rt_priority:
+                argv += ["--rt-priority", str(a.rt_priority)]
         if self.recorder:
             argv += ["--wait-for", "recorder"]
         return argv
@@ -322,15 +325,32 @@ class Launcher:
         )
 
     def poll(self) -> list[Part]:
-        """Parts that exited since the last poll."""
+        """Parts that exited since the last poll (reaped here, with their CPU time)."""
         ended = []
         for part in self.parts:
             if part.exit_code is None and part.proc is not None:
-                code = part.proc.poll()
+                code = self._reap(part, block=False)
                 if code is not None:
-                    part.exit_code = code
                     ended.append(part)
         return ended
+
+    @staticmethod
+    def _reap(part: Part, block: bool) -> int | None:
+        # wait4 instead of Popen.poll: the same exit status plus the child's CPU time.
+        proc = part.proc
+        assert proc is not None
+        if proc.returncode is None:
+            try:
+                pid, status, usage = os.wait4(proc.pid, 0 if block else os.WNOHANG)
+            except ChildProcessError:  # reaped elsewhere
+                proc.wait()
+            else:
+                if pid == 0:
+                    return None
+                proc.returncode = os.waitstatus_to_exitcode(status)
+                part.cpu_s = usage.ru_utime + usage.ru_stime
+        part.exit_code = proc.returncode
+        return part.exit_code
 
     def running(self) -> list[Part]:
         return [p for p in self.parts if p.exit_code is None]
@@ -358,14 +378,14 @@ class Launcher:
                 _signal_group(part.pid, signal.SIGKILL)
         for part in targets:
             if part.proc is not None and part.exit_code is None:
-                part.exit_code = part.proc.wait()
+                self._reap(part, block=True)
             # Anything else left in the group (a grandchild) goes too.
             _signal_group(part.pid, signal.SIGKILL)
 
     def reap(self) -> None:
         for part in self.parts:
             if part.proc is not None and part.exit_code is None:
-                part.exit_code = part.proc.wait()
+                self._reap(part, block=True)
             if part.log_file is not None:
                 part.log_file.close()
                 part.log_file = None
@@ -559,7 +579,13 @@ class Launcher:
                 "loop": plant.get("loop", {}),
             },
             "processes": [
-                {"role": p.role, "id": p.id, "pid": p.pid, "exit_code": p.exit_code}
+                {
+                    "role": p.role,
+                    "id": p.id,
+                    "pid": p.pid,
+                    "exit_code": p.exit_code,
+                    "cpu_s": p.cpu_s,
+                }
                 for p in self.parts
             ],
             "faults": {str(i): agents[i].get("faults", {}) for i in sc.agent_ids},
