@@ -258,6 +258,14 @@ def add_process_args(p: argparse.ArgumentParser) -> None:
         default="monotonic",
         help="swarm clock: monotonic (one machine) or realtime (synchronised clocks)",
     )
+    t.add_argument(
+        "--rt-priority",
+        type=int,
+        default=None,
+        metavar="N",
+        help="run at SCHED_FIFO priority N (best effort: needs root or CAP_SYS_NICE; Zenoh's "
+        "threads inherit it)",
+    )
     p.add_argument("--out", default=None, help="folder for the final report (and the trace)")
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
     add_fault_args(p)

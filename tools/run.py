@@ -106,6 +106,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="seconds between SIGTERM and SIGKILL when stopping the parts",
     )
     p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=10,
+        metavar="N",
+        help="realtime: SCHED_FIFO priority of the plant, leader and agents (best effort; 0: "
+        "normal scheduling); the recorder stays at normal priority",
+    )
+    p.add_argument(
         "--start-delay",
         type=float,
         default=0.5,
