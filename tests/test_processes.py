@@ -1,0 +1,217 @@
+"""tools.processes: the plant, leader and agent processes over real Zenoh on loopback."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+from bus.transport import Bus, make_config
+from sitl.scenario import load
+from sitl.simulator import InProcessSimulator
+from tools.processes import (
+    EXIT_STOPPED,
+    EXIT_TIMEOUT,
+    Inbox,
+    add_process_args,
+    options_from_args,
+    parse_t0,
+    parse_wait_for,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+WAIT = 60.0  # upper bound on every wait; tests finish as soon as the event happens
+SHORT = ["--set", "sim.duration=0.5", "--set", "sim.rms_window=[0.25, 0.5]"]
+
+
+def free_endpoint() -> str:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser()
+    add_process_args(p)
+    return p.parse_args(argv)
+
+
+def spawn(role: str, *argv: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", role, *argv],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def finish(procs: list[subprocess.Popen]) -> list[tuple[int, str]]:
+    """Wait for every process (killing all if one hangs) -> [(returncode, stderr)]."""
+    out = []
+    try:
+        for p in procs:
+            _, err = p.communicate(timeout=WAIT)
+            out.append((p.returncode, err))
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    return out
+
+
+# -- pure parts ----------------------------------------------------------------------------------
+
+
+def test_inbox_hands_items_over_in_order_and_counts_what_it_drops():
+    inbox = Inbox(limit=3)
+    for k in range(5):
+        inbox.put("state", 2, b"%d" % k)
+    assert inbox.take() == [("state", 2, b"0"), ("state", 2, b"1"), ("state", 2, b"2")]
+    assert inbox.dropped == 2 and inbox.received == 3
+    assert inbox.take() == []
+
+
+def test_inbox_take_wakes_when_an_item_arrives_from_another_thread():
+    inbox = Inbox()
+    threading.Timer(0.05, inbox.put, ("meas", 1, b"x")).start()
+    assert inbox.take(timeout=WAIT) == [("meas", 1, b"x")]
+
+
+def test_cli_flags_override_the_bus_table_and_the_entry_point_is_not_dialled_by_itself():
+    sc = load(
+        "paper_case1",
+        [
+            'bus.ns="site1/swarm"',
+            'bus.listen="tcp/127.0.0.1:7000"',
+            'bus.connect=["tcp/127.0.0.1:7000", "tcp/127.0.0.1:7001"]',
+            'bus.mode="lockstep"',
+        ],
+    )
+    opts = options_from_args(sc, parse(["paper_case1"]))
+    assert opts.ns == "site1/swarm" and opts.mode == "lockstep"
+    assert opts.listen == ["tcp/127.0.0.1:7000"]
+    assert opts.connect == ["tcp/127.0.0.1:7001"]  # not to itself
+    opts = options_from_args(
+        sc,
+        parse(
+            [
+                "paper_case1",
+                "--ns",
+                "other",
+                "--connect",
+                "tcp/127.0.0.1:7002",
+                "--listen",
+                "tcp/127.0.0.1:0",
+            ]
+        ),
+    )
+    assert opts.ns == "other"
+    assert opts.listen == ["tcp/127.0.0.1:0"] and opts.connect == ["tcp/127.0.0.1:7002"]
+
+
+def test_bad_options_are_rejected_naming_the_culprit():
+    with pytest.raises(ValueError, match="lsiten"):
+        options_from_args(
+            load("paper_case1", ['bus.lsiten="tcp/127.0.0.1:1"']), parse(["paper_case1"])
+        )
+    with pytest.raises(ValueError, match="--t0"):
+        options_from_args(load("paper_case1"), parse(["paper_case1", "--mode", "realtime"]))
+    with pytest.raises(ValueError, match="bus.mode"):
+        options_from_args(load("paper_case1", ['bus.mode="fast"']), parse(["paper_case1"]))
+    with pytest.raises(ValueError, match="role"):
+        parse_wait_for("router")
+    with pytest.raises(ValueError, match="--t0"):
+        parse_t0("soon")
+    assert parse_t0("1.5") == (1_500_000_000, False)
+    assert parse_t0("-") == (None, True)
+    assert parse_wait_for("recorder") == ("recorder", None)
+    assert parse_wait_for("agent:3") == ("agent", 3)
+
+
+# -- real processes ------------------------------------------------------------------------------
+
+
+def test_lockstep_processes_reproduce_the_in_process_simulator(tmp_path):
+    entry = free_endpoint()
+    common = ["paper_case1", *SHORT, "--out", str(tmp_path), "--step-timeout", "30"]
+    procs = [spawn("plant", *common, "--listen", entry)]
+    procs.append(spawn("leader", *common, "--connect", entry))
+    procs += [spawn("agent", *common, "--connect", entry, "--id", str(i)) for i in (1, 2, 3, 4)]
+    results = finish(procs)
+    assert [rc for rc, _ in results] == [0] * 6, [err[-600:] for _, err in results]
+
+    got = json.loads((tmp_path / "metrics.json").read_text())
+    want = InProcessSimulator(load("paper_case1", [s for s in SHORT if s != "--set"])).run()
+    for key in ("rms_tracking", "rms_consensus", "max_abs_u"):
+        for a, b in zip(got[key], want.metrics[key], strict=True):
+            assert a == pytest.approx(b, rel=1e-9, abs=0.0), key
+    assert got["mode"] == "lockstep" and got["steps"] == 500 and not got["diverged"]
+    assert (tmp_path / "trace.npz").exists()
+    for i in (1, 2, 3, 4):
+        report = json.loads((tmp_path / f"agent-{i}.json").read_text())
+        assert report["exit_code"] == 0 and report["step"] == 499
+        assert report["counters"]["rejected_messages"] == 0
+
+
+def test_a_lockstep_step_timeout_says_what_was_missing(tmp_path):
+    # Agent 4 is "up" (its liveliness token, held by this test) but never publishes:
+    # its neighbours 1 and 3 must time out naming its state, the plant naming the cmds.
+    entry = free_endpoint()
+    common = ["paper_case1", *SHORT, "--step-timeout", "2", "--resend-after", "0.3"]
+    with Bus(make_config(listen=[entry])) as bus:
+        bus.declare_liveliness("agent", 4)
+        procs = [spawn("plant", *common, "--connect", entry)]
+        procs.append(spawn("leader", *common, "--connect", entry))
+        procs += [spawn("agent", *common, "--connect", entry, "--id", str(i)) for i in (1, 2, 3)]
+        (plant_rc, plant_err), _leader, (a1_rc, a1_err), _a2, (a3_rc, a3_err) = finish(procs)
+    assert a1_rc == EXIT_TIMEOUT and "the state of step 0 from agent(s) [4]" in a1_err
+    assert a3_rc == EXIT_TIMEOUT and "the state of step 0 from agent(s) [4]" in a3_err
+    assert plant_rc == EXIT_TIMEOUT and "cmd of step 0 from agent(s) [1, 3, 4]" in plant_err
+
+
+def test_start_up_waits_are_bounded_and_name_the_missing_parts():
+    rc, err = finish(
+        [
+            spawn(
+                "plant",
+                "paper_case1",
+                *SHORT,
+                "--listen",
+                free_endpoint(),
+                "--startup-timeout",
+                "1",
+            )
+        ]
+    )[0]
+    assert rc == EXIT_TIMEOUT
+    assert "leader, agent 1, agent 2, agent 3, agent 4" in err
+
+
+def test_sigterm_stops_a_process_cleanly_and_its_token_goes_away():
+    entry = free_endpoint()
+    with Bus(make_config(listen=[entry])) as bus:
+        watcher = bus.watch_liveliness()
+        proc = spawn(
+            "leader", "paper_case1", *SHORT, "--connect", entry, "--startup-timeout", "600"
+        )
+        try:
+            assert watcher.wait_alive("leader", 0, WAIT)
+            os.kill(proc.pid, signal.SIGTERM)
+            _, err = proc.communicate(timeout=WAIT)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        assert proc.returncode == EXIT_STOPPED, err
+        assert "stopped by SIGTERM" in err
+        assert watcher.wait_gone("leader", 0, WAIT)
