@@ -273,6 +273,11 @@ class Launcher:
         child_listen = [] if loopback else [_endpoint(proto, host, 0)]
         py = [sys.executable, "-m", "tools.cli"]
         common = self._common_args(child_listen)
+        plant_args = list(common)
+        if self.mode == "realtime" and self.args.rt_priority:
+            # The plant is the physics clock: it outranks the agents when the CPUs are short.
+            k = plant_args.index("--rt-priority")
+            plant_args[k + 1] = str(self.args.rt_priority + 1)
         if self.recorder:
             rec = [*py, "record", self.args.scenario]
             for expr in self.args.overrides:
@@ -281,7 +286,7 @@ class Launcher:
             for ep in child_listen:
                 rec += ["--listen", ep]
             self.parts.append(Part("recorder", 0, rec, self.logs / "recorder.log"))
-        self.parts.append(Part("plant", 0, [*py, "plant", *common], self.logs / "plant.log"))
+        self.parts.append(Part("plant", 0, [*py, "plant", *plant_args], self.logs / "plant.log"))
         self.parts.append(Part("leader", 0, [*py, "leader", *common], self.logs / "leader.log"))
         for i in self.sc.agent_ids:
             argv = [*py, "agent", *common, "--id", str(i), *self._fault_args()]
