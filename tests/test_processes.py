@@ -18,6 +18,7 @@ from bus.transport import Bus, make_config
 from sitl.scenario import load
 from sitl.simulator import InProcessSimulator
 from tools.processes import (
+    EXIT_PEER_GONE,
     EXIT_STOPPED,
     EXIT_TIMEOUT,
     Inbox,
@@ -163,20 +164,34 @@ def test_lockstep_processes_reproduce_the_in_process_simulator(tmp_path):
         assert report["counters"]["rejected_messages"] == 0
 
 
-def test_a_lockstep_step_timeout_says_what_was_missing(tmp_path):
+def test_a_lockstep_step_timeout_says_what_was_missing():
     # Agent 4 is "up" (its liveliness token, held by this test) but never publishes:
-    # its neighbours 1 and 3 must time out naming its state, the plant naming the cmds.
+    # its neighbours 1 and 3 time out naming its state; the plant (patient) then sees them go.
     entry = free_endpoint()
-    common = ["paper_case1", *SHORT, "--step-timeout", "2", "--resend-after", "0.3"]
+    common = ["paper_case1", *SHORT, "--resend-after", "0.3", "--connect", entry]
     with Bus(make_config(listen=[entry])) as bus:
         bus.declare_liveliness("agent", 4)
-        procs = [spawn("plant", *common, "--connect", entry)]
-        procs.append(spawn("leader", *common, "--connect", entry))
-        procs += [spawn("agent", *common, "--connect", entry, "--id", str(i)) for i in (1, 2, 3)]
-        (plant_rc, plant_err), _leader, (a1_rc, a1_err), _a2, (a3_rc, a3_err) = finish(procs)
+        procs = [spawn("plant", *common, "--step-timeout", "60")]
+        procs.append(spawn("leader", *common, "--step-timeout", "60"))
+        procs += [spawn("agent", *common, "--step-timeout", "2", "--id", str(i)) for i in (1, 3)]
+        procs.append(spawn("agent", *common, "--step-timeout", "60", "--id", "2"))
+        (plant_rc, plant_err), _leader, (a1_rc, a1_err), (a3_rc, a3_err), _a2 = finish(procs)
     assert a1_rc == EXIT_TIMEOUT and "the state of step 0 from agent(s) [4]" in a1_err
     assert a3_rc == EXIT_TIMEOUT and "the state of step 0 from agent(s) [4]" in a3_err
-    assert plant_rc == EXIT_TIMEOUT and "cmd of step 0 from agent(s) [1, 3, 4]" in plant_err
+    assert plant_rc == EXIT_PEER_GONE and "went away while the plant waited" in plant_err
+
+
+def test_the_plant_step_timeout_names_the_missing_cmds():
+    entry = free_endpoint()
+    with Bus(make_config(listen=[entry])) as bus:
+        for i in (1, 2, 3, 4):
+            bus.declare_liveliness("agent", i)
+        bus.declare_liveliness("leader", 0)
+        rc, err = finish(
+            [spawn("plant", "paper_case1", *SHORT, "--connect", entry, "--step-timeout", "1")]
+        )[0]
+    assert rc == EXIT_TIMEOUT
+    assert "waited 1 s for the cmd of step 0 from agent(s) [1, 2, 3, 4]" in err
 
 
 def test_start_up_waits_are_bounded_and_name_the_missing_parts():

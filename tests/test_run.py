@@ -141,7 +141,21 @@ def test_full_paper_case1_lockstep_equals_swarm_sim(tmp_path):
     assert_same_numbers(got, want)
 
 
+def _fifo_unavailable() -> str | None:
+    probe = "from firmware_py.realtime import try_realtime; print(try_realtime(priority=1).get('reason', ''))"
+    done = subprocess.run(
+        [sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, timeout=WAIT
+    )
+    reason = done.stdout.strip()
+    return f"SCHED_FIFO not available ({reason})" if done.returncode or reason else None
+
+
 def test_realtime_swarm_converges(tmp_path):
+    # Six 1 kHz-class Python processes share 2 cores: without SCHED_FIFO the OS's time
+    # slicing delays commands by whole milliseconds and the test would measure the machine.
+    reason = _fifo_unavailable()
+    if reason:
+        pytest.skip(reason)
     # dt = 2 ms keeps the 6 processes inside 2 cores with room; the mechanics are those of 1 kHz.
     overrides = ["sim.dt=0.002", "sim.duration=4.0", "sim.rms_window=[3.0, 4.0]"]
     proc = swarm_run(
