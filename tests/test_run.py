@@ -142,7 +142,10 @@ def test_full_paper_case1_lockstep_equals_swarm_sim(tmp_path):
 
 
 def _fifo_unavailable() -> str | None:
-    probe = "from firmware_py.realtime import try_realtime; print(try_realtime(priority=1).get('reason', ''))"
+    probe = (
+        "from firmware_py.realtime import try_realtime; "
+        "print(try_realtime(priority=1).get('reason', ''))"
+    )
     done = subprocess.run(
         [sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, timeout=WAIT
     )
