@@ -43,8 +43,14 @@ from .neighbours import LeaderTable, NeighbourTable
 log = logging.getLogger("swarm.agent")
 
 POLICIES = ("drop", "predict", "hold")
-STALENESS_KEYS = {"neighbour_timeout", "leader_timeout", "policy", "predict_horizon",
-                  "measurement_timeout", "measurement_hold"}
+STALENESS_KEYS = {
+    "neighbour_timeout",
+    "leader_timeout",
+    "policy",
+    "predict_horizon",
+    "measurement_timeout",
+    "measurement_hold",
+}
 
 
 class StalenessPolicy:
@@ -52,16 +58,24 @@ class StalenessPolicy:
         table = dict(table or {})
         unknown = sorted(set(table) - STALENESS_KEYS)
         if unknown:
-            raise ValueError(f"staleness: unknown key(s) {unknown}; known: {sorted(STALENESS_KEYS)}")
-        self.neighbour_timeout = _positive("staleness.neighbour_timeout",
-                                           table.get("neighbour_timeout", 0.25))
-        self.leader_timeout = _positive("staleness.leader_timeout", table.get("leader_timeout", 0.5))
-        self.predict_horizon = _positive("staleness.predict_horizon",
-                                         table.get("predict_horizon", 0.05))
-        self.measurement_timeout = _positive("staleness.measurement_timeout",
-                                             table.get("measurement_timeout", 0.1))
-        self.measurement_hold = _positive("staleness.measurement_hold",
-                                          table.get("measurement_hold", 0.5))
+            raise ValueError(
+                f"staleness: unknown key(s) {unknown}; known: {sorted(STALENESS_KEYS)}"
+            )
+        self.neighbour_timeout = _positive(
+            "staleness.neighbour_timeout", table.get("neighbour_timeout", 0.25)
+        )
+        self.leader_timeout = _positive(
+            "staleness.leader_timeout", table.get("leader_timeout", 0.5)
+        )
+        self.predict_horizon = _positive(
+            "staleness.predict_horizon", table.get("predict_horizon", 0.05)
+        )
+        self.measurement_timeout = _positive(
+            "staleness.measurement_timeout", table.get("measurement_timeout", 0.1)
+        )
+        self.measurement_hold = _positive(
+            "staleness.measurement_hold", table.get("measurement_hold", 0.5)
+        )
         self.policy = table.get("policy", "drop")
         if self.policy not in POLICIES:
             raise ValueError(f"staleness.policy must be one of {POLICIES}, got {self.policy!r}")
@@ -102,6 +116,7 @@ class AgentNode:
         self.meas_stamp = -math.inf
         self.meas_step = -1
         self._active: list[NeighbourSlot] = []
+        self._v = [0.0] * ((c.n + 2) * c.m)
         self._lost = {j: False for j in neighbours}
         self._leader_lost = False
         # Seqs start at the wall clock (us), so a restarted agent is heard again.
@@ -169,7 +184,8 @@ class AgentNode:
     def sense(self, t: float, step: int) -> bytes:
         c = self.controller
         c.sense(t)
-        return encode_state(self.id, self._seq_state.next(), t, step, c.state, c.nu)
+        v = self._v if c.leader_estimate_at(t, self._v) else None
+        return encode_state(self.id, self._seq_state.next(), t, step, c.state, c.nu, v)
 
     def act(self, t: float, step: int) -> bytes:
         u = self.step_law(t)
@@ -198,9 +214,15 @@ class AgentNode:
                 self._lost[slot.agent_id] = lost
                 if lost:
                     self.lost_events += 1
-                    log.warning("agent %d: neighbour %d lost (sample %.3f s old, timeout %.3f s), "
-                                "policy %s", self.id, slot.agent_id, age, pol.neighbour_timeout,
-                                pol.policy)
+                    log.warning(
+                        "agent %d: neighbour %d lost (sample %.3f s old, timeout %.3f s), "
+                        "policy %s",
+                        self.id,
+                        slot.agent_id,
+                        age,
+                        pol.neighbour_timeout,
+                        pol.policy,
+                    )
                 else:
                     log.info("agent %d: neighbour %d back", self.id, slot.agent_id)
             if lost:
@@ -217,8 +239,12 @@ class AgentNode:
                 self._leader_lost = not leader_ok
                 if not leader_ok:
                     self.lost_events += 1
-                    log.warning("agent %d: leader reference lost (%.3f s old, timeout %.3f s): "
-                                "holding", self.id, t - lslot.stamp, pol.leader_timeout)
+                    log.warning(
+                        "agent %d: leader reference lost (%.3f s old, timeout %.3f s): holding",
+                        self.id,
+                        t - lslot.stamp,
+                        pol.leader_timeout,
+                    )
                 else:
                     log.info("agent %d: leader reference back", self.id)
         if any_lost:
@@ -254,5 +280,9 @@ class AgentNode:
         }
 
     def rejected_total(self) -> int:
-        return (sum(self.table.rejected.values()) + sum(self.leader.rejected.values())
-                + sum(self.meas_decoder.rejected.values()) + self.meas_stale)
+        return (
+            sum(self.table.rejected.values())
+            + sum(self.leader.rejected.values())
+            + sum(self.meas_decoder.rejected.values())
+            + self.meas_stale
+        )

@@ -71,12 +71,19 @@ def _floats(values: object) -> list[float]:
 
 
 def encode_state(
-    sender: int, seq: int, stamp: float, step: int, x: list[float], nu: list[float]
+    sender: int,
+    seq: int,
+    stamp: float,
+    step: int,
+    x: list[float],
+    nu: list[float],
+    v: list[float] | None = None,
 ) -> bytes:
-    """Hot-path encoder of an agent state (no dataclass needed)."""
-    return _packb(
-        [SCHEMA_VERSION, KIND_STATE, sender, seq, float(stamp), step, _floats(x), _floats(nu)]
-    )
+    """Hot-path encoder of an agent state (no dataclass needed); ``v`` is optional."""
+    msg = [SCHEMA_VERSION, KIND_STATE, sender, seq, float(stamp), step, _floats(x), _floats(nu)]
+    if v:
+        msg.append(_floats(v))
+    return _packb(msg)
 
 
 def encode_ref(seq: int, stamp: float, step: int, y: list[float], sender: int = LEADER_ID) -> bytes:
@@ -107,7 +114,7 @@ def encode(msg: Message) -> bytes:
     """Encode any message dataclass to its wire bytes."""
     kind = type(msg)
     if kind is AgentState:
-        return encode_state(msg.sender, msg.seq, msg.stamp, msg.step, msg.x, msg.nu)
+        return encode_state(msg.sender, msg.seq, msg.stamp, msg.step, msg.x, msg.nu, msg.v)
     if kind is LeaderRef:
         return encode_ref(msg.seq, msg.stamp, msg.step, msg.y, msg.sender)
     if kind is PlantMeas:
@@ -130,7 +137,7 @@ class Decoder:
     ``NeighbourTable`` does).
     """
 
-    __slots__ = ("n", "m", "len_x", "len_y", "rejected", "decoded")
+    __slots__ = ("n", "m", "len_x", "len_y", "len_v", "rejected", "decoded")
 
     def __init__(self, n: int, m: int = 1) -> None:
         if type(n) is not int or type(m) is not int or n < 1 or m < 1:
@@ -139,12 +146,13 @@ class Decoder:
         self.m = m
         self.len_x = n * m
         self.len_y = (n + 1) * m
+        self.len_v = (n + 2) * m  # an agent's leader estimate y0..y0^(n+1)
         self.rejected: dict[str, int] = dict.fromkeys(REASONS, 0)
         self.decoded = 0
 
     # -- shared checks -----------------------------------------------------
 
-    def _header(self, payload: bytes, kind: str, n_fields: int) -> list | None:
+    def _header(self, payload: bytes, kind: str, n_fields: int, n_max: int = 0) -> list | None:
         """Unpack and check ``[version, kind, sender, seq, stamp, step, ...]``."""
         rejected = self.rejected
         try:
@@ -164,7 +172,7 @@ class Decoder:
         if len(arr) < 2 or type(arr[1]) is not str or arr[1] != kind:
             rejected["kind"] += 1
             return None
-        if len(arr) != n_fields:
+        if len(arr) != n_fields and not n_fields < len(arr) <= n_max:
             rejected["length"] += 1
             return None
         _, _, sender, seq, stamp, step = arr[:6]
@@ -221,7 +229,14 @@ class Decoder:
         self, payload: bytes, key_sender: int
     ) -> tuple[int, float, int, list[float], list[float]] | None:
         """Validated ``(seq, stamp, step, x, nu)`` of a state from ``key_sender``, else None."""
-        arr = self._header(payload, KIND_STATE, 8)
+        fields = self.parse_state_v(payload, key_sender)
+        return None if fields is None else fields[:5]
+
+    def parse_state_v(
+        self, payload: bytes, key_sender: int
+    ) -> tuple[int, float, int, list[float], list[float], list[float] | None] | None:
+        """As ``parse_state`` plus the optional leader estimate ``v`` (None if absent)."""
+        arr = self._header(payload, KIND_STATE, 8, 9)
         if arr is None:
             return None
         sender = arr[2]
@@ -236,15 +251,20 @@ class Decoder:
         nu = self._vector(arr[7], self.m)
         if nu is None:
             return None
+        v = None
+        if len(arr) == 9:
+            v = self._vector(arr[8], self.len_v)
+            if v is None:
+                return None
         self.decoded += 1
-        return arr[3], float(arr[4]), arr[5], x, nu
+        return arr[3], float(arr[4]), arr[5], x, nu, v
 
     def decode_state(self, payload: bytes, key_sender: int) -> AgentState | None:
-        fields = self.parse_state(payload, key_sender)
+        fields = self.parse_state_v(payload, key_sender)
         if fields is None:
             return None
-        seq, stamp, step, x, nu = fields
-        return AgentState(key_sender, seq, stamp, step, x, nu)
+        seq, stamp, step, x, nu, v = fields
+        return AgentState(key_sender, seq, stamp, step, x, nu, v or [])
 
     def decode_state_into(
         self, payload: bytes, key_sender: int, slot: Any, received_at: float | None = None

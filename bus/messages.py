@@ -28,7 +28,11 @@ ROLES = ("agent", "plant", "leader", "recorder")
 
 @dataclass(slots=True)
 class AgentState:
-    """Agent i's state estimate ``x`` (m*n) and ``nu`` (m) = f_i + g_i u_i(prev) + d_hat_i."""
+    """Agent i's state estimate ``x`` (m*n) and ``nu`` (m) = f_i + g_i u_i(prev) + d_hat_i.
+
+    ``v`` (optional, m*(n+2) or empty): the agent's estimate of the leader's
+    reference and its derivatives y0..y0^(n+1) at ``stamp`` (delay compensation, docs/delay.md).
+    """
 
     sender: int
     seq: int
@@ -36,6 +40,7 @@ class AgentState:
     step: int
     x: list[float]
     nu: list[float]
+    v: list[float] = field(default_factory=list)
 
 
 @dataclass(slots=True)

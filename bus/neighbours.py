@@ -34,6 +34,8 @@ TABLE_REASONS = ("duplicate", "stale_seq", "not_neighbour")
 def _copy_neighbour(src: NeighbourSlot, dst: NeighbourSlot) -> None:
     dst.x[:] = src.x
     dst.nu[:] = src.nu
+    dst.v[:] = src.v
+    dst.v_valid = src.v_valid
     dst.stamp = src.stamp
     dst.step = src.step
     dst.seq = src.seq
@@ -84,15 +86,18 @@ class NeighbourTable:
             if slot is None:
                 self.rejected["not_neighbour"] += 1
                 return False
-            fields = self.decoder.parse_state(payload, key_sender)
+            fields = self.decoder.parse_state_v(payload, key_sender)
             if fields is None:
                 return False
-            seq, stamp, step, x, nu = fields
+            seq, stamp, step, x, nu, v = fields
             if seq <= slot.seq:
                 self.rejected["duplicate" if seq == slot.seq else "stale_seq"] += 1
                 return False
             slot.x[:] = x
             slot.nu[:] = nu
+            if v is not None:
+                slot.v[:] = v
+            slot.v_valid = v is not None
             slot.stamp = stamp
             slot.step = step
             slot.seq = seq

@@ -21,6 +21,7 @@ import math
 from collections.abc import Mapping, Sequence
 
 from .consensus import BarrierConsensusLaw, LinearConsensusLaw
+from .consensus import _taylor_in_place as _taylor
 from .disturbance_observer import DisturbanceObserver
 from .high_gain_observer import CascadedHighGainObserver, PlainHighGainObserver
 from .model import Model
@@ -93,6 +94,11 @@ class AgentController:
         self._xa = [[0.0] * n for _ in range(m)]  # per-axis view of the estimate
         self._f = [0.0] * m
         self._g = [1.0] * m
+        # Leader estimate v: y0..y0^(n+1) per axis, published with the state (docs/delay.md).
+        self.v = [0.0] * ((n + 2) * m)
+        self.v_stamp = -math.inf
+        self.v_valid = False
+        self._vtmp = [0.0] * (n + 2)
         self.numeric_faults = 0
         self.steps = 0
         self._fresh = True  # re-initialise observers at the next sense()
@@ -106,6 +112,7 @@ class AgentController:
             law.reset()
         for a in range(self.m):
             self.u[a] = 0.0
+        self.v_valid = False
         self._fresh = True
 
     def sense(self, t: float) -> None:
@@ -138,6 +145,9 @@ class AgentController:
             d_hat = dob.update(xa[n - 1], self.dt) if self.barrier else 0.0
             f = self.model.f(xa)
             g = self.model.g(xa)
+            if g == 0.0 or not (math.isfinite(f) and math.isfinite(g) and math.isfinite(d_hat)):
+                self._fault()  # (1) needs g != 0: u is undefined here
+                return
             self._f[a], self._g[a], self.d_hat[a] = f, g, d_hat
             self.nu[a] = f + g * self.u[a] + d_hat
             for k in range(n):
@@ -157,16 +167,53 @@ class AgentController:
         dt = self.dt
         for a in range(self.m):
             dob = self.dobs[a]
-            u = self.laws[a].update(t, self._xa[a], self._f[a], self._g[a], self.d_hat[a],
-                                    dob.s_d, self.nu[a], slots, leader)
+            u = self.laws[a].update(
+                t,
+                self._xa[a],
+                self._f[a],
+                self._g[a],
+                self.d_hat[a],
+                dob.s_d,
+                self.nu[a],
+                slots,
+                leader,
+            )
             if not math.isfinite(u):
                 self._fault()
                 return self.u
             self.u[a] = u
             if self.barrier:
                 dob.propagate(self._f[a], self._g[a], u, dt)
+        self._update_leader_estimate(t, slots, leader)
         self.steps += 1
         return self.u
+
+    def _update_leader_estimate(
+        self, t: float, slots: Sequence[NeighbourSlot], leader: LeaderSlot
+    ) -> None:
+        ok = True
+        for a in range(self.m):
+            ok = self.laws[a].errors.leader_estimate(slots, leader, t, self.v) and ok
+        if ok:
+            self.v_stamp = t
+            self.v_valid = True
+
+    def leader_estimate_at(self, t: float, out: list[float]) -> bool:
+        """The leader estimate predicted to ``t`` (for publishing with the state)."""
+        if not self.v_valid:
+            return False
+        n2 = self.n + 2
+        tau = t - self.v_stamp
+        buf = self._vtmp
+        for a in range(self.m):
+            base = a * n2
+            for k in range(n2):
+                buf[k] = self.v[base + k]
+            if tau > 0.0:
+                _taylor(buf, n2, tau)
+            for k in range(n2):
+                out[base + k] = buf[k]
+        return True
 
     def hold(self, t: float) -> list[float]:
         """The safe output when the consensus input is stale (leader or all neighbours lost).

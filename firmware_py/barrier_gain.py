@@ -6,6 +6,11 @@ Two phases (Obeid et al., Automatica 2018, the source of Lemma 2):
   * barrier: K_b(sigma) = omega p / (omega - |sigma|) (5), which holds sigma
     inside (-omega, omega) in continuous time.
 
+t_bar is also taken when sigma settles inside ``entry_band * omega`` without
+changing sign: with tanh(a sigma) in place of sgn, a bounded disturbance can
+hold the equilibrium of sigma on the side it started from, and the adaptive
+gain would then grow without bound (like sqrt(t)) in a long run.
+
 In discrete time |sigma| can still step to or past the barrier, where (5) is
 infinite or negative. The gain is never evaluated there: the step falls back
 to the adaptive phase (IMPLEMENTING.md, note 3) and re-enters the barrier phase
@@ -13,7 +18,14 @@ at the next zero crossing inside the barrier. The adaptive phase restarts from
 the present gain capped at K_b(omega/2) = 2p: measured on paper case 1,
 restarting from the uncapped present gain (which can be sampled next to the
 wall, K ~ 3000) diverges, and restarting from the gain the first adaptive phase
-ended with diverges too; the cap gives a worst RMS tracking error of 1e-5.
+ended with diverges too.
+
+``k_max`` caps the barrier value where the *sampled* loop stops being stable:
+for u_s[k+1] = u_s[k] - dt K tanh(a s) the linearised loop gain is 1 - a dt K,
+so K > 2 / (a dt) (= 20 = 4p with Table 1's numbers at 1 ms) overshoots zero
+every step. Near the wall (5) is orders of magnitude above that; one such step
+threw paper case 1 from 1e-5 to 0.1 errors. The cap keeps the continuous law's
+shape where the sampled loop can follow it.
 """
 
 from __future__ import annotations
@@ -25,16 +37,38 @@ BARRIER = 1
 class BarrierAdaptiveGain:
     """K(t, sigma) of (8): one instance per sliding variable (s_i of (22), s_d of (29))."""
 
-    __slots__ = ("rate", "omega", "p", "k0", "phase", "gain", "_last_sigma", "_started",
-                 "barrier_exits", "overshoots")
+    __slots__ = (
+        "rate",
+        "omega",
+        "p",
+        "k0",
+        "phase",
+        "gain",
+        "_last_sigma",
+        "_started",
+        "barrier_exits",
+        "overshoots",
+        "k_max",
+        "entry_band",
+    )
 
-    def __init__(self, rate: float, omega: float, p: float, k0: float) -> None:
+    def __init__(
+        self,
+        rate: float,
+        omega: float,
+        p: float,
+        k0: float,
+        k_max: float = float("inf"),
+        entry_band: float = 0.5,
+    ) -> None:
         if not (rate > 0 and omega > 0 and p > 0 and k0 > 0):
             raise ValueError("BarrierAdaptiveGain: rate, omega, p and k0 must all be > 0")
         self.rate = float(rate)
         self.omega = float(omega)
         self.p = float(p)
         self.k0 = float(k0)
+        self.k_max = float(k_max)
+        self.entry_band = float(entry_band)
         self.barrier_exits = 0
         self.overshoots = 0
         self.reset()
@@ -54,7 +88,8 @@ class BarrierAdaptiveGain:
         mag = sigma if sigma >= 0.0 else -sigma
         if self.phase == BARRIER:
             if mag < self.omega:
-                self.gain = self.omega * self.p / (self.omega - mag)
+                k = self.omega * self.p / (self.omega - mag)
+                self.gain = k if k < self.k_max else self.k_max
             else:
                 # Stepped out of the barrier: adapt upward from the present gain.
                 self.phase = ADAPTIVE
@@ -65,7 +100,9 @@ class BarrierAdaptiveGain:
                 self.gain = min(self.gain, 2.0 * self.p) + self.rate * mag * dt
         else:
             crossed = self._started and (sigma == 0.0 or (sigma > 0.0) != (self._last_sigma > 0.0))
-            if crossed and mag < self.omega:
+            if (crossed and mag < self.omega) or (
+                self._started and mag <= self.entry_band * self.omega
+            ):
                 self.phase = BARRIER
                 self.gain = self.omega * self.p / (self.omega - mag)
             elif crossed:

@@ -17,8 +17,9 @@ The barrier law, (19)-(25) (and (43)-(48) with estimates in place of x):
     u   = [b y0^(n) + sum_j a_ij nu_j - D (d_hat + f) - chi + u_s] / (D g)   (19)
 
 with D = sum_j a_ij + b_i over the neighbours the runtime passes this step
-(a neighbour lost past its timeout may be dropped, see bus.agent_node) and nu_j = f_j + g_j u_j(t - tau) + d_hat_j, which each
-neighbour publishes itself (Remark 5, note 7).
+(a neighbour lost past its timeout may be dropped, see bus.agent_node) and
+nu_j = f_j + g_j u_j(t - tau) + d_hat_j, which each neighbour publishes itself
+(Remark 5, note 7).
 
 The linear baseline (IMPLEMENTING.md, note 11) is the same feedback
 linearisation with chi = sum_k alpha_{k+1} e^(k), no u_s and no d_hat.
@@ -38,187 +39,258 @@ class ConsensusErrors:
     """Computes e^(0..n-1) of (15)/(45), the neighbour term sum_j a_ij nu_j and D_i.
 
     Every neighbour sample carries its stamp s_j; ``compensation`` decides how a
-    sample taken tau = now - s_j ago is brought to ``now`` (docs/delay.md):
+    sample taken tau = now - s_j ago is used (docs/delay.md):
 
-    * ``"none"``: used as it is (the paper's law; fragile beyond a few ms);
+    * ``"none"``: as it is (the paper's law; fragile beyond a few ms);
     * ``"predict"``: the neighbour's state is extrapolated along the chain of
       integrators, x_j(now) ~ sum_m x_{j,k+m}(s_j) tau^m / m!, with its own
       published top derivative nu_j;
-    * ``"relative"`` (the default): the *relative* state r = x_i - x_j is formed
-      at the neighbour's stamp, from this agent's own recorded history, and only
-      r is extrapolated: x_j(now) ~ x_i(now) - Taylor_tau(r(s_j)). Near consensus
-      every agent moves along the same leader trajectory, so the common motion
-      over tau comes from the agent's own exact measurements and the prediction
-      error is of the order of the (small) relative motion, not of the motion
-      itself. The top derivative is handled the same way:
-      nu_j(now) ~ nu_i(now) - (nu_i(s_j) - nu_j(s_j)).
+    * ``"observer"`` (the default): a delayed neighbour is replaced by its
+      estimate v_j of the leader's reference (``leader_estimate``), predicted to
+      ``now``. v is smooth, so the prediction is accurate to O(tau^(n+2)), and
+      the agent's own state enters undelayed: delay no longer reaches the fast
+      loop, and the neutral-type coupling through u_j(t - tau) (Remark 5), which
+      makes the paper's law diverge at 10 ms, is gone. A neighbour that sends no
+      estimate is predicted as in "predict".
 
-    The leader's reference carries all derivatives up to n of a smooth signal, so
-    it is extrapolated by Taylor in both compensating modes. A sample whose stamp
-    equals ``now`` is used exactly as it is in every mode.
+    A sample whose stamp equals ``now`` is used exactly as it is in every mode,
+    so lockstep without injected faults runs the paper's law unchanged.
+
+    Besides e^(n-1) at ``now``, ``e_top_prev`` is e^(n-1) one step earlier
+    computed from the *same* samples, so the sliding variable (25) is a true
+    derivative and not the jump a newly arrived (or lost) sample would cause.
     """
 
-    __slots__ = ("n", "axis", "b", "degree", "e", "compensation", "nu_sum", "deg_now", "y0n",
-                 "_xj", "_yl", "_r", "_own", "_ht", "_hx", "_head", "_count", "_cap", "_nu_rings", "e_top_raw")
+    __slots__ = (
+        "n",
+        "axis",
+        "b",
+        "degree",
+        "dt",
+        "e",
+        "e_top_prev",
+        "compensation",
+        "nu_sum",
+        "deg_now",
+        "y0n",
+        "top_rate",
+        "_xj",
+        "_vj",
+        "_acc",
+        "_x_top_prev",
+        "_raw_top_prev",
+        "_rate_stamp",
+        "_rate_top",
+        "_rate_valid",
+        "nu_change",
+        "_raw_nu_prev",
+    )
 
-    def __init__(self, n: int, b: float, degree: float, axis: int = 0,
-                 compensation: str = "relative", history: int = 512) -> None:
-        if compensation not in ("none", "predict", "relative"):
-            raise ValueError(f"compensation must be none, predict or relative, got {compensation!r}")
+    def __init__(
+        self,
+        n: int,
+        b: float,
+        degree: float,
+        axis: int = 0,
+        compensation: str = "observer",
+        dt: float = 0.001,
+    ) -> None:
+        if compensation not in ("none", "predict", "observer"):
+            raise ValueError(
+                f"compensation must be none, predict or observer, got {compensation!r}"
+            )
         self.n = n
         self.axis = axis
         self.b = float(b)
         self.degree = float(degree)
-        self.e = [0.0] * n
+        self.dt = float(dt)
         self.compensation = compensation
+        self.e = [0.0] * n
+        self.e_top_prev = 0.0
         self.nu_sum = 0.0
-        self.e_top_raw = 0.0
         self.deg_now = self.degree
         self.y0n = 0.0
-        self._xj = [0.0] * (n + 1)
-        self._yl = [0.0] * (n + 1)
-        self._r = [0.0] * (n + 1)
-        self._own = [0.0] * (n + 1)
-        # Own history ring: stamps and [x_1..x_n, nu] per sample.
-        self._cap = history
-        self._ht = [-math.inf] * history
-        self._hx = [[0.0] * (n + 1) for _ in range(history)]
-        self._head = -1
-        self._count = 0
-        self._nu_rings: dict = {}
+        self.top_rate = 0.0  # y0^(n+1), from successive leader samples
+        self._xj = [0.0] * (n + 2)
+        self._vj = [0.0] * (n + 2)
+        self._acc = [0.0] * (n + 2)
+        self._raw_top_prev: dict[int, float] = {}
+        self._raw_nu_prev: dict[int, float] = {}
+        self.nu_change = 0.0
+        self.reset()
 
     def reset(self) -> None:
-        self._head = -1
-        self._count = 0
+        self._x_top_prev = math.nan
+        self._raw_top_prev.clear()
+        self._raw_nu_prev.clear()
+        self.nu_change = 0.0
+        self._rate_stamp = -math.inf
+        self._rate_top = 0.0
+        self._rate_valid = False
 
-    def _record(self, now: float, x: Sequence[float], nu: float) -> None:
-        head = (self._head + 1) % self._cap
-        self._head = head
-        if self._count < self._cap:
-            self._count += 1
-        self._ht[head] = now
-        row = self._hx[head]
-        n = self.n
-        for k in range(n):
-            row[k] = x[k]
-        row[n] = nu
-
-    def _own_at(self, stamp: float) -> list[float]:
-        """Own [x, nu] at ``stamp``, linearly interpolated in the history (clamped to it)."""
-        out, n1, cap = self._own, self.n + 1, self._cap
-        ht, hx = self._ht, self._hx
-        idx = self._head
-        newer = idx
-        for _ in range(self._count - 1):
-            if ht[idx] <= stamp:
-                break
-            newer = idx
-            idx = (idx - 1) % cap
-        t0, t1 = ht[idx], ht[newer]
-        a, b = hx[idx], hx[newer]
-        if idx == newer or t1 <= t0 or stamp <= t0:
-            for k in range(n1):
-                out[k] = a[k]
-        else:
-            w = (stamp - t0) / (t1 - t0)
-            if w > 1.0:
-                w = 1.0
-            for k in range(n1):
-                out[k] = a[k] + w * (b[k] - a[k])
-        return out
-
-    def _nu_mean(self, slot: NeighbourSlot) -> float:
-        ring = self._nu_rings.get(slot.agent_id)
-        if ring is None:
-            ring = self._nu_rings[slot.agent_id] = [[0.0] * NU_WIN, 0, -1, 0]
-        buf, head, last_seq, count = ring
-        if slot.seq != last_seq:
-            head = (head + 1) % NU_WIN
-            buf[head] = slot.nu[self.axis]
-            count = min(count + 1, NU_WIN)
-            ring[1], ring[2], ring[3] = head, slot.seq, count
-        if count == 0:
-            return slot.nu[self.axis]
-        acc = 0.0
-        for i in range(count):
-            acc += buf[(head - i) % NU_WIN]
-        return acc / count
-
-    def update(self, x: Sequence[float], nu_own: float, slots: Sequence[NeighbourSlot],
-               leader: LeaderSlot, now: float) -> list[float]:
-        """Fill ``e``, ``nu_sum``, ``deg_now`` and ``y0n`` for this instant; returns e."""
-        n, e, b, axis = self.n, self.e, self.b, self.axis
+    def update(
+        self,
+        x: Sequence[float],
+        nu_own: float,
+        slots: Sequence[NeighbourSlot],
+        leader: LeaderSlot,
+        now: float,
+    ) -> list[float]:
+        """Fill ``e``, ``e_top_prev``, ``nu_sum``, ``deg_now`` and ``y0n``; returns e."""
+        n, e, b, axis, dt = self.n, self.e, self.b, self.axis, self.dt
         comp = self.compensation
-        if comp == "relative":
-            self._record(now, x, nu_own)
+        nm1 = n - 1
+        x_top_prev = self._x_top_prev
+        if x_top_prev != x_top_prev:  # first step: no history, no jump
+            x_top_prev = x[nm1]
         for k in range(n):
             e[k] = 0.0
+        top_prev = 0.0
         nu_sum = 0.0
+        nu_change = 0.0
         deg = b
         base = axis * n
         xj = self._xj
-        top_raw = 0.0
-        nm1 = n - 1
+        raw_prev = self._raw_top_prev
         for slot in slots:
             if not slot.valid:
                 continue
             w = slot.weight
             sx = slot.x
             tau = now - slot.stamp
-            top_raw += w * (x[nm1] - sx[base + nm1])
             if comp == "none" or tau <= 0.0:
                 for k in range(n):
                     e[k] += w * (x[k] - sx[base + k])
                 nu_sum += w * slot.nu[axis]
-            elif comp == "predict":
-                for k in range(n):
-                    xj[k] = sx[base + k]
-                xj[n] = self._nu_mean(slot)
-                _taylor_in_place(xj, n + 1, tau)
+                xj_top = sx[base + nm1]
+                prev = raw_prev.get(slot.agent_id, xj_top)
+                raw_prev[slot.agent_id] = xj_top
+                nuj = slot.nu[axis]
+                nu_change += w * (nuj - self._raw_nu_prev.get(slot.agent_id, nuj))
+                self._raw_nu_prev[slot.agent_id] = nuj
+                top_prev += w * (x_top_prev - prev)
+            else:
+                vb = axis * (n + 2)
+                if comp == "observer" and slot.v_valid:
+                    sv = slot.v
+                    for k in range(n + 2):
+                        xj[k] = sv[vb + k]
+                    length = n + 2
+                else:
+                    for k in range(n):
+                        xj[k] = sx[base + k]
+                    xj[n] = slot.nu[axis]
+                    length = n + 1
+                # The same samples one step earlier (tau - dt >= 0 here: a sample is
+                # never used before its stamp).
+                prev = _taylor_at(xj, length, tau - dt if tau > dt else 0.0, nm1)
+                _taylor_in_place(xj, length, tau)
                 for k in range(n):
                     e[k] += w * (x[k] - xj[k])
-                if LAMBDA >= 0.0 and leader.valid:
-                    lb = axis * (n + 1)
-                    y0n_s = leader.y[lb + n]
-                    nu_sum += w * (y0n_s + LAMBDA * (xj[n] - y0n_s))
-                else:
-                    nu_sum += w * xj[n]
-            else:
-                own = self._own_at(slot.stamp)
-                r = self._r
-                for k in range(n):
-                    r[k] = own[k] - sx[base + k]
-                r[n] = own[n] - slot.nu[axis]
-                if REL_TAYLOR:
-                    _taylor_in_place(r, n + 1, tau)
-                for k in range(n):
-                    e[k] += w * r[k]  # x_i(now) - x_j(now) ~ r(now)
-                nu_sum += w * (nu_own - r[n] if REL_NU_OWN else slot.nu[axis])
+                nu_sum += w * xj[n]
+                top_prev += w * (x_top_prev - prev)
+                raw_prev.pop(slot.agent_id, None)
             deg += w
         if b > 0.0:
-            yl = self._yl
+            yl = self._vj
             ybase = axis * (n + 1)
             ly = leader.y
             for k in range(n + 1):
                 yl[k] = ly[ybase + k]
+            yl[n + 1] = self.top_rate
             tau = now - leader.stamp
-            if comp == "relative" and PAST_LEADER and tau > 0.0:
-                own = self._own_at(leader.stamp)
-                for k in range(n):
-                    e[k] += b * (own[k] - yl[k])
+            if comp != "none" and tau > 0.0:
+                prev = _taylor_at(yl, n + 2, tau - dt if tau > dt else 0.0, nm1)
+                _taylor_in_place(yl, n + 2, tau)
             else:
-                if comp != "none" and tau > 0.0:
-                    _taylor_in_place(yl, n + 1, tau)
-                for k in range(n):
-                    e[k] += b * (x[k] - yl[k])
-            top_raw += b * (x[nm1] - yl[nm1])
+                key = -1  # the leader's slot in the raw history
+                prev = raw_prev.get(key, yl[nm1])
+                raw_prev[key] = yl[nm1]
+            for k in range(n):
+                e[k] += b * (x[k] - yl[k])
+            top_prev += b * (x_top_prev - prev)
             self.y0n = yl[n]
         else:
             self.y0n = 0.0
+        self._x_top_prev = x[nm1]
+        self.e_top_prev = top_prev
+        self.nu_change = nu_change
         self.nu_sum = nu_sum
-        self.e_top_raw = top_raw
         self.deg_now = deg if deg > 0.0 else self.degree
         return e
+
+    def leader_estimate(
+        self, slots: Sequence[NeighbourSlot], leader: LeaderSlot, now: float, out: list[float]
+    ) -> bool:
+        """Agent i's estimate v_i of the leader's y0..y0^(n+1) at ``now`` (axis block of ``out``).
+
+        v_i = (sum_j a_ij v_j + b_i y0) / (sum_j a_ij + b_i) over the inputs that
+        have one, each predicted to ``now`` by Taylor (v and y0 are smooth). It is
+        a Jacobi sweep per step whose iteration matrix is D^-1 A (x) T(tau), with
+        T(tau) unit upper triangular, so it contracts like D^-1 A (spectral radius
+        < 1 by Lemma 1) whatever the delay, and its fixed point is v_i = y0 for
+        every agent. The leader sends y0..y0^(n); y0^(n+1) is estimated by
+        differencing successive references (open loop: no feedback through v).
+        False if no input had an estimate.
+        """
+        n, axis = self.n, self.axis
+        n2 = n + 2
+        vb = axis * n2
+        acc = self._acc
+        for k in range(n2):
+            acc[k] = 0.0
+        wsum = 0.0
+        vj = self._vj
+        for slot in slots:
+            if not (slot.valid and slot.v_valid):
+                continue
+            w = slot.weight
+            sv = slot.v
+            for k in range(n2):
+                vj[k] = sv[vb + k]
+            tau = now - slot.stamp
+            if tau > 0.0:
+                _taylor_in_place(vj, n2, tau)
+            for k in range(n2):
+                acc[k] += w * vj[k]
+            wsum += w
+        if self.b > 0.0 and leader.valid:
+            ly = leader.y
+            lb = axis * (n + 1)
+            top = ly[lb + n]
+            span = leader.stamp - self._rate_stamp
+            if not self._rate_valid or span < 0.0:
+                self._rate_stamp, self._rate_top, self._rate_valid = leader.stamp, top, True
+            elif span >= RATE_SPAN:
+                self.top_rate = (top - self._rate_top) / span
+                self._rate_stamp, self._rate_top = leader.stamp, top
+            for k in range(n + 1):
+                vj[k] = ly[lb + k]
+            vj[n + 1] = self.top_rate
+            tau = now - leader.stamp
+            if tau > 0.0:
+                _taylor_in_place(vj, n2, tau)
+            for k in range(n2):
+                acc[k] += self.b * vj[k]
+            wsum += self.b
+        if wsum <= 0.0:
+            return False
+        for k in range(n2):
+            out[vb + k] = acc[k] / wsum
+        return True
+
+
+def _taylor_at(v: list[float], length: int, tau: float, k: int) -> float:
+    """Entry k of the Taylor prediction of v over tau, without touching v."""
+    acc = v[k]
+    term = 1.0
+    for m in range(1, length - k):
+        term *= tau / m
+        acc += v[k + m] * term
+    return acc
+
+
+RATE_SPAN = 0.004  # s between the leader samples differenced for y0^(n+1)
 
 
 def _taylor_in_place(v: list[float], length: int, tau: float) -> None:
@@ -232,15 +304,12 @@ def _taylor_in_place(v: list[float], length: int, tau: float) -> None:
         v[k] = acc
 
 
-import os
-NU_WIN = int(os.environ.get("NU_WIN", "1"))
-PAST_LEADER = os.environ.get("PAST_LEADER", "0") == "1"
-REL_TAYLOR = os.environ.get("REL_TAYLOR", "1") == "1"
-REL_NU_OWN = os.environ.get("REL_NU_OWN", "1") == "1"
-LAMBDA = float(os.environ.get("LAMBDA", "-1"))
-RAW_H = os.environ.get("RAW_H", "0") == "1"
-_COMPENSATION = {"none": "none", "predict": "predict", "relative": "relative",
-                 "default": "predict"}
+_COMPENSATION = {
+    "none": "none",
+    "predict": "predict",
+    "observer": "observer",
+    "default": "observer",
+}
 
 
 def sig(v: float, beta: float) -> float:
@@ -255,11 +324,34 @@ def sig(v: float, beta: float) -> float:
 class BarrierConsensusLaw:
     """(19)-(25): the distributed finite-time adaptive consensus tracking law, one axis."""
 
-    __slots__ = ("params", "n", "dt", "b", "degree", "errors", "gain", "u_s", "int_chi", "h_prev",
-                 "s", "chi", "u", "_started", "_alpha", "_beta", "_a", "axis")
+    __slots__ = (
+        "params",
+        "n",
+        "dt",
+        "b",
+        "degree",
+        "errors",
+        "gain",
+        "u_s",
+        "sd_prev",
+        "s",
+        "chi",
+        "u",
+        "_started",
+        "_alpha",
+        "_beta",
+        "_a",
+        "axis",
+    )
 
-    def __init__(self, params: ControllerParams, neighbour_weights: Sequence[float], b: float,
-                 dt: float, axis: int = 0) -> None:
+    def __init__(
+        self,
+        params: ControllerParams,
+        neighbour_weights: Sequence[float],
+        b: float,
+        dt: float,
+        axis: int = 0,
+    ) -> None:
         self.params = params
         self.n = params.n
         self.dt = float(dt)
@@ -268,9 +360,14 @@ class BarrierConsensusLaw:
         self.degree = float(sum(neighbour_weights)) + self.b
         if self.degree <= 0.0:
             raise ValueError("an agent needs at least one neighbour or a leader link (b > 0)")
-        self.errors = ConsensusErrors(self.n, b, self.degree, axis,
-                                      _COMPENSATION[params.compensation])
-        self.gain = BarrierAdaptiveGain(params.K[0], params.omega[0], params.p[0], params.K0[0])
+        self.errors = ConsensusErrors(
+            self.n, b, self.degree, axis, _COMPENSATION[params.compensation], dt
+        )
+        # 2 / (a dt): above it the sampled loop u_s[k+1] = u_s[k] - dt K tanh(a s)
+        # overshoots zero every step (its linearisation has gain 1 - a dt K < -1).
+        self.gain = BarrierAdaptiveGain(
+            params.K[0], params.omega[0], params.p[0], params.K0[0], k_max=2.0 / (params.a * dt)
+        )
         self._alpha = params.alpha
         self._beta = params.beta
         self._a = params.a
@@ -280,16 +377,24 @@ class BarrierConsensusLaw:
         self.errors.reset()
         self.gain.reset()
         self.u_s = 0.0  # (21): u_s(0) = 0
-        self.int_chi = 0.0
-        self.h_prev = 0.0
+        self.sd_prev = 0.0
         self.s = 0.0
         self.chi = 0.0
         self.u = 0.0
         self._started = False
 
-    def update(self, now: float, x: Sequence[float], f: float, g: float, d_hat: float,
-               s_d: float, nu_own: float, slots: Sequence[NeighbourSlot],
-               leader: LeaderSlot) -> float:
+    def update(
+        self,
+        now: float,
+        x: Sequence[float],
+        f: float,
+        g: float,
+        d_hat: float,
+        s_d: float,
+        nu_own: float,
+        slots: Sequence[NeighbourSlot],
+        leader: LeaderSlot,
+    ) -> float:
         n, dt = self.n, self.dt
         errors = self.errors
         e = errors.update(x, nu_own, slots, leader, now)
@@ -297,17 +402,25 @@ class BarrierConsensusLaw:
         chi = 0.0
         for k in range(n):
             chi += alpha[k] * sig(e[k], beta[k])  # (20)
-        h = (errors.e_top_raw if RAW_H else e[n - 1]) + self.int_chi + s_d  # (24)
+        # (24)-(25): s = (h[k] - h[k-1]) / dt with h = e^(n-1) + int chi + s_d, where
+        # e^(n-1)[k-1] is recomputed from this step's samples (ConsensusErrors).
         if self._started:
-            s = (h - self.h_prev) / dt  # (25)
+            s = (e[n - 1] - errors.e_top_prev) / dt + self.chi + (s_d - self.sd_prev) / dt
+            # Remark 5 makes the law use u_j of the previous step, so over the last
+            # step every neighbour's true x_j,n' differed from the nu_j the law
+            # cancelled by nu_j[k] - nu_j[k-1]: a mismatch this agent *knows*. It is
+            # the neighbours' own input chatter, not a disturbance of this agent; left
+            # in s it drives u_s into a period-2 limit cycle with |s| ~ 1 >> omega,
+            # where the barrier phase never engages (paper case 1: 5e-5 instead of
+            # 1.1e-5 worst RMS, and bimodal in the last bits of the initial state).
+            s += errors.nu_change
         else:
             s = 0.0
         k_s = self.gain.update(s, dt) if self._started else self.gain.gain
         self.u_s -= dt * k_s * math.tanh(self._a * s)  # (21), smoothed sgn (note 4)
         nbr, deg, y0n = errors.nu_sum, errors.deg_now, errors.y0n
         u = (self.b * y0n + nbr - deg * (d_hat + f) - chi + self.u_s) / (deg * g)  # (19)
-        self.int_chi += dt * chi
-        self.h_prev = h
+        self.sd_prev = s_d
         self.s = s
         self.chi = chi
         self.u = u
@@ -320,8 +433,14 @@ class LinearConsensusLaw:
 
     __slots__ = ("params", "n", "b", "degree", "errors", "u", "axis", "_alpha")
 
-    def __init__(self, params: ControllerParams, neighbour_weights: Sequence[float], b: float,
-                 dt: float, axis: int = 0) -> None:
+    def __init__(
+        self,
+        params: ControllerParams,
+        neighbour_weights: Sequence[float],
+        b: float,
+        dt: float,
+        axis: int = 0,
+    ) -> None:
         self.params = params
         self.n = params.n
         self.b = float(b)
@@ -329,8 +448,9 @@ class LinearConsensusLaw:
         self.degree = float(sum(neighbour_weights)) + self.b
         if self.degree <= 0.0:
             raise ValueError("an agent needs at least one neighbour or a leader link (b > 0)")
-        self.errors = ConsensusErrors(self.n, b, self.degree, axis,
-                                      _COMPENSATION[params.compensation])
+        self.errors = ConsensusErrors(
+            self.n, b, self.degree, axis, _COMPENSATION[params.compensation], dt
+        )
         self._alpha = params.alpha
         self.u = 0.0
 
@@ -338,9 +458,18 @@ class LinearConsensusLaw:
         self.errors.reset()
         self.u = 0.0
 
-    def update(self, now: float, x: Sequence[float], f: float, g: float, d_hat: float,
-               s_d: float, nu_own: float, slots: Sequence[NeighbourSlot],
-               leader: LeaderSlot) -> float:
+    def update(
+        self,
+        now: float,
+        x: Sequence[float],
+        f: float,
+        g: float,
+        d_hat: float,
+        s_d: float,
+        nu_own: float,
+        slots: Sequence[NeighbourSlot],
+        leader: LeaderSlot,
+    ) -> float:
         n = self.n
         errors = self.errors
         e = errors.update(x, nu_own, slots, leader, now)

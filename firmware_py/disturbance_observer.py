@@ -21,8 +21,9 @@ class DisturbanceObserver:
 
     __slots__ = ("a", "gain", "phi", "s_d", "d_hat", "_sd0")
 
-    def __init__(self, rate: float, omega: float, p: float, k0: float, a: float,
-                 s_d0: float = 0.0) -> None:
+    def __init__(
+        self, rate: float, omega: float, p: float, k0: float, a: float, s_d0: float = 0.0
+    ) -> None:
         self.a = float(a)
         self.gain = BarrierAdaptiveGain(rate, omega, p, k0)
         self._sd0 = float(s_d0)

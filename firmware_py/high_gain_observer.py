@@ -37,11 +37,28 @@ def _sat(v: float) -> float:
 class CascadedHighGainObserver:
     """Estimates x_2..x_n of one axis from y = x_1, (35)-(40)."""
 
-    __slots__ = ("n", "gamma", "M", "eps", "dt", "c", "x_hat", "_phi", "_g0", "_g1",
-                 "_stage_decay", "_stage_g0", "_stage_g1", "_y_prev", "_prev_in", "_started")
+    __slots__ = (
+        "n",
+        "gamma",
+        "M",
+        "eps",
+        "dt",
+        "c",
+        "x_hat",
+        "_phi",
+        "_g0",
+        "_g1",
+        "_stage_decay",
+        "_stage_g0",
+        "_stage_g1",
+        "_y_prev",
+        "_prev_in",
+        "_started",
+    )
 
-    def __init__(self, n: int, gamma: tuple[float, ...], M: tuple[float, ...], eps: float,
-                 dt: float) -> None:
+    def __init__(
+        self, n: int, gamma: tuple[float, ...], M: tuple[float, ...], eps: float, dt: float
+    ) -> None:
         if n < 2:
             raise ValueError("CascadedHighGainObserver needs n >= 2")
         if not (eps > 0 and dt > 0):
@@ -99,8 +116,11 @@ class CascadedHighGainObserver:
         for r in range(2, self.n):
             v_prev = self._prev_in[r]
             v = xh[r - 1]
-            c[r] = (self._stage_decay[r] * c[r] + self._stage_g0[r] * v_prev
-                    + self._stage_g1[r] * (v - v_prev))
+            c[r] = (
+                self._stage_decay[r] * c[r]
+                + self._stage_g0[r] * v_prev
+                + self._stage_g1[r] * (v - v_prev)
+            )
             self._prev_in[r] = v
             g = self.gamma[r]
             xh[r] = M[r - 1] * _sat(g * (c[r] + v) / (eps * M[r - 1]))

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 LAWS = ("barrier", "linear")
-COMPENSATIONS = ("none", "predict", "relative", "default")
+COMPENSATIONS = ("none", "predict", "observer", "default")
 
 
 class ParameterError(ValueError):
@@ -42,7 +42,7 @@ def _vector(name: str, value: Any, length: int) -> tuple[float, ...]:
     if isinstance(value, str) or not isinstance(value, Sequence):
         raise ParameterError(f"{name} must be a list of {length} numbers, got {value!r}")
     if len(value) != length:
-        raise ParameterError(f"{name} must have {length} entries (one per order), got {len(value)}")
+        raise ParameterError(f"{name} must have {length} entries, got {len(value)}")
     return tuple(_number(f"{name}[{i}]", v) for i, v in enumerate(value))
 
 
@@ -59,7 +59,9 @@ def is_hurwitz(alpha: Sequence[float]) -> bool:
     """Whether s^n + alpha_n s^(n-1) + ... + alpha_2 s + alpha_1 is Hurwitz (Lemma 3)."""
     coeffs = [1.0, *reversed([float(a) for a in alpha])]
     roots = np.roots(coeffs)
-    return bool(np.all(roots.real < 0.0))
+    # A relative margin: np.roots puts the imaginary-axis roots of a marginal
+    # polynomial, e.g. (s + 1)(s^2 + 1), at real parts of +-1e-16.
+    return bool(np.all(roots.real < -1e-9 * np.maximum(1.0, np.abs(roots))))
 
 
 def beta_from_beta_n(beta_n: float, n: int) -> tuple[float, ...]:
@@ -132,6 +134,8 @@ class ControllerParams:
 
     def __post_init__(self) -> None:
         n = self.n
+        if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+            raise ParameterError(f"model order n must be an int >= 1, got {n!r}")
         if self.law not in LAWS:
             raise ParameterError(f"controller.law must be one of {LAWS}, got {self.law!r}")
         if self.compensation not in COMPENSATIONS:
@@ -144,15 +148,20 @@ class ControllerParams:
             _positive(f"controller.alpha[{i}]", a)
         if not is_hurwitz(self.alpha):
             poly = " + ".join(
-                [f"s^{n}"] + [f"{self.alpha[k]:g} s^{k}" if k else f"{self.alpha[0]:g}"
-                              for k in range(n - 1, -1, -1)]
+                [f"s^{n}"]
+                + [
+                    f"{self.alpha[k]:g} s^{k}" if k else f"{self.alpha[0]:g}"
+                    for k in range(n - 1, -1, -1)
+                ]
             )
             raise ParameterError(f"controller.alpha: {poly} must be Hurwitz (Lemma 3)")
         for i, b in enumerate(self.beta):
             if not 0.0 < b <= 1.0:
                 raise ParameterError(f"controller.beta[{i}] must be in (0, 1], got {b}")
         expected = beta_from_beta_n(self.beta[-1], n)
-        if any(abs(b - e) > 1e-6 * max(1.0, abs(e)) for b, e in zip(self.beta, expected, strict=True)):
+        if any(
+            abs(b - e) > 1e-6 * max(1.0, abs(e)) for b, e in zip(self.beta, expected, strict=True)
+        ):
             want = ", ".join(f"{e:.6g}" for e in expected)
             raise ParameterError(
                 f"controller.beta must satisfy (11) with beta_n = {self.beta[-1]:g}: "
@@ -186,7 +195,7 @@ class ObserverParams:
             raise ParameterError(f"observer: unknown key(s) {unknown}; known: {sorted(known)}")
         for key in ("gamma", "M", "eps"):
             if key not in table:
-                raise ParameterError(f"observer.{key} is required for measurement = \"output\"")
+                raise ParameterError(f'observer.{key} is required for measurement = "output"')
         gamma = _vector("observer.gamma", table["gamma"], n)
         M = _vector("observer.M", table["M"], n - 1) if n > 1 else ()
         return cls(n=n, gamma=gamma, M=M, eps=_number("observer.eps", table["eps"]))

@@ -21,13 +21,27 @@ class NeighbourSlot:
     """The freshest state a neighbour published (Remark 5, note 7).
 
     ``x``: its state estimate (m*n); ``nu``: its own estimate of x_{j,n}' per
-    axis, ``f_j + g_j u_j(prev) + d_hat_j``; ``stamp``: sample time in swarm
+    axis, ``f_j + g_j u_j(prev) + d_hat_j``; ``v``: its estimate of the leader's
+    reference y0..y0^(n+1) (m*(n+2), valid if ``v_valid``); ``stamp``: sample time in swarm
     time; ``step``: its step counter; ``seq``: its message sequence number;
     ``received_at``: swarm time of arrival; ``valid``: has ever been filled.
     """
 
-    __slots__ = ("agent_id", "weight", "n", "m", "x", "nu", "stamp", "step", "seq",
-                 "received_at", "valid")
+    __slots__ = (
+        "agent_id",
+        "weight",
+        "n",
+        "m",
+        "x",
+        "nu",
+        "v",
+        "v_valid",
+        "stamp",
+        "step",
+        "seq",
+        "received_at",
+        "valid",
+    )
 
     def __init__(self, agent_id: int, weight: float, n: int, m: int = 1) -> None:
         self.agent_id = agent_id
@@ -36,6 +50,8 @@ class NeighbourSlot:
         self.m = m
         self.x = [0.0] * (n * m)
         self.nu = [0.0] * m
+        self.v = [0.0] * ((n + 2) * m)  # its leader estimate y0..y0^(n+1) per axis
+        self.v_valid = False
         self.stamp = -math.inf
         self.step = -1
         self.seq = -1

@@ -16,11 +16,16 @@ class LeaderReference:
     lists give one value per axis (e.g. a 3-D circle: two sines a quarter turn apart).
     """
 
-    def __init__(self, n: int, m: int = 1, kind: str = "sine",
-                 amplitude: float | Sequence[float] = 1.0,
-                 omega: float | Sequence[float] = 1.0,
-                 phase: float | Sequence[float] = 0.0,
-                 offset: float | Sequence[float] = 0.0) -> None:
+    def __init__(
+        self,
+        n: int,
+        m: int = 1,
+        kind: str = "sine",
+        amplitude: float | Sequence[float] = 1.0,
+        omega: float | Sequence[float] = 1.0,
+        phase: float | Sequence[float] = 0.0,
+        offset: float | Sequence[float] = 0.0,
+    ) -> None:
         if kind not in KINDS:
             raise ValueError(f"leader.kind must be one of {KINDS}, got {kind!r}")
         self.n, self.m, self.kind = n, m, kind

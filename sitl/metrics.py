@@ -14,8 +14,9 @@ import numpy as np
 DIVERGENCE_BOUND = 1e6
 
 
-def graph_matrices(ids: Sequence[int], edges: Mapping[tuple[int, int], float],
-                   b: Mapping[int, float]) -> tuple[np.ndarray, np.ndarray]:
+def graph_matrices(
+    ids: Sequence[int], edges: Mapping[tuple[int, int], float], b: Mapping[int, float]
+) -> tuple[np.ndarray, np.ndarray]:
     index = {aid: k for k, aid in enumerate(ids)}
     adj = np.zeros((len(ids), len(ids)))
     for (i, j), w in edges.items():
@@ -24,7 +25,9 @@ def graph_matrices(ids: Sequence[int], edges: Mapping[tuple[int, int], float],
     return adj, bvec
 
 
-def consensus_errors(y: np.ndarray, y0: np.ndarray, adj: np.ndarray, bvec: np.ndarray) -> np.ndarray:
+def consensus_errors(
+    y: np.ndarray, y0: np.ndarray, adj: np.ndarray, bvec: np.ndarray
+) -> np.ndarray:
     """(15) from true outputs: y (T, N, m), y0 (T, m) -> e (T, N, m)."""
     deg = adj.sum(axis=1) + bvec
     neigh = np.einsum("ij,tjm->tim", adj, y)
@@ -80,8 +83,11 @@ def compute_metrics(
         "window": [float(window[0]), float(window[1])],
         "rms_tracking": [_num(v) for v in rms_tracking],
         "rms_consensus": [_num(v) for v in rms_consensus],
-        "max_abs_u": [_num(v) for v in np.nanmax(np.abs(u).reshape(u.shape[0], u.shape[1], -1),
-                                                   axis=(0, 2))] if u.size else [],
+        "max_abs_u": [
+            _num(v) for v in np.nanmax(np.abs(u).reshape(u.shape[0], u.shape[1], -1), axis=(0, 2))
+        ]
+        if u.size
+        else [],
         "steps": int(steps),
         "diverged": diverged,
         "worst_rms_tracking": _num(np.nanmax(rms_tracking)) if not diverged else None,

@@ -79,8 +79,9 @@ class DoubleIntegrator:
 
     n = 2
 
-    def __init__(self, m: int = 1, amplitude: float = 0.0, frequency: float = 0.5,
-                 phase: float = 0.0) -> None:
+    def __init__(
+        self, m: int = 1, amplitude: float = 0.0, frequency: float = 0.5, phase: float = 0.0
+    ) -> None:
         self.m = int(m)
         self.amplitude = float(amplitude)
         self.frequency = float(frequency)
@@ -96,6 +97,7 @@ class DoubleIntegrator:
         return self.amplitude * math.sin(2.0 * math.pi * self.frequency * t + self.phase + axis)
 
 
-def double_integrator(m: int = 1, amplitude: float = 0.0, frequency: float = 0.5,
-                      phase: float = 0.0) -> DoubleIntegrator:
+def double_integrator(
+    m: int = 1, amplitude: float = 0.0, frequency: float = 0.5, phase: float = 0.0
+) -> DoubleIntegrator:
     return DoubleIntegrator(m, amplitude, frequency, phase)

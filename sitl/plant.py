@@ -11,8 +11,9 @@ from collections.abc import Sequence
 from firmware_py.model import Model
 
 
-def dynamics(t: float, x: Sequence[float], u: float, model: Model, out: list[float],
-             axis: int = 0) -> list[float]:
+def dynamics(
+    t: float, x: Sequence[float], u: float, model: Model, out: list[float], axis: int = 0
+) -> list[float]:
     """(1) for one axis: chain of integrators with the model's f, g and the true d."""
     n = model.n
     for k in range(n - 1):
@@ -46,8 +47,17 @@ class Plant:
             for a in range(int(getattr(model, "m", 1))):
                 self._rk4_axis(model, x, a * n, n, t, u[i][a], dt, a)
 
-    def _rk4_axis(self, model: Model, x: list[float], base: int, n: int, t: float, u: float,
-                  dt: float, axis: int) -> None:
+    def _rk4_axis(
+        self,
+        model: Model,
+        x: list[float],
+        base: int,
+        n: int,
+        t: float,
+        u: float,
+        dt: float,
+        axis: int,
+    ) -> None:
         k1, k2, k3, k4 = (self._k[j][:n] for j in range(4))
         xa = [x[base + k] for k in range(n)]
         tmp = [0.0] * n

@@ -16,6 +16,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from bus.agent_node import StalenessPolicy
+from bus.faults import FaultPlan
 from firmware_py.agent import AgentController
 from firmware_py.model import Model, build_model
 from firmware_py.params import ControllerParams, ObserverParams, ParameterError
@@ -23,9 +25,23 @@ from firmware_py.params import ControllerParams, ObserverParams, ParameterError
 from .leader import LeaderReference
 
 _BARE_WORD = re.compile(r"[A-Za-z_][A-Za-z0-9_\-]*")
-TOP_KEYS = {"name", "description", "sim", "leader", "graph", "controller", "observer", "agents",
-            "faults", "bus", "staleness", "vehicles", "formation"}
+TOP_KEYS = {
+    "name",
+    "description",
+    "sim",
+    "leader",
+    "graph",
+    "controller",
+    "observer",
+    "agents",
+    "faults",
+    "bus",
+    "staleness",
+    "vehicles",
+    "formation",
+}
 SIM_KEYS = {"dt", "duration", "rms_window", "measurement"}
+BUS_KEYS = {"listen", "connect", "ns", "mode"}
 
 
 class ScenarioError(ValueError):
@@ -126,8 +142,9 @@ class Scenario:
 
 
 def builtin_scenarios() -> list[str]:
-    return sorted(p.name for p in resources.files("sitl.scenarios").iterdir()
-                  if p.name.endswith(".toml"))
+    return sorted(
+        p.name for p in resources.files("sitl.scenarios").iterdir() if p.name.endswith(".toml")
+    )
 
 
 def resolve_path(path: str | Path) -> Path:
@@ -139,11 +156,13 @@ def resolve_path(path: str | Path) -> Path:
     candidate = resources.files("sitl.scenarios") / name
     if candidate.is_file():
         return Path(str(candidate))
-    raise ScenarioError(f"scenario {str(path)!r} not found (built-in: {', '.join(builtin_scenarios())})")
+    raise ScenarioError(
+        f"scenario {str(path)!r} not found (built-in: {', '.join(builtin_scenarios())})"
+    )
 
 
 def parse_set(expr: str) -> tuple[list[str | int], Any]:
-    """``dotted.key=value`` with a TOML value (``observer.eps=0.001``, ``controller.law="linear"``)."""
+    """``dotted.key=value``, a TOML value (``observer.eps=0.001``, ``controller.law=linear``)."""
     if "=" not in expr:
         raise ScenarioError(f"--set {expr!r}: expected dotted.key=value")
     key, _, value = expr.partition("=")
@@ -233,7 +252,10 @@ def from_dict(raw: dict[str, Any], path: str = "<dict>") -> Scenario:
         raise ScenarioError(f"sim.rms_window must be [t0, t1], got {window!r}")
     w0, w1 = _num("sim.rms_window[0]", window[0]), _num("sim.rms_window[1]", window[1])
     if not 0 <= w0 < w1 <= duration + 1e-9:
-        raise ScenarioError(f"sim.rms_window [{w0}, {w1}] must satisfy 0 <= t0 < t1 <= duration")
+        raise ScenarioError(
+            f"sim.rms_window [{w0}, {w1}] must satisfy 0 <= t0 < t1 <= duration ({duration}); "
+            "set sim.rms_window together with sim.duration"
+        )
     measurement = sim.get("measurement", "full")
     if measurement not in ("full", "output"):
         raise ScenarioError(f'sim.measurement must be "full" or "output", got {measurement!r}')
@@ -281,7 +303,9 @@ def from_dict(raw: dict[str, Any], path: str = "<dict>") -> Scenario:
         agents.append(AgentSpec(aid, model_path, dict(args), x0, sd0, dict(ctrl), extra))
     orders = {(mod.n, int(getattr(mod, "m", 1))) for mod in models.values()}
     if len(orders) != 1:
-        raise ScenarioError(f"all agents must share one order n and axis count m, got {sorted(orders)}")
+        raise ScenarioError(
+            f"all agents must share one order n and axis count m, got {sorted(orders)}"
+        )
     n, m = orders.pop()
 
     ids = set(models)
@@ -308,6 +332,18 @@ def from_dict(raw: dict[str, Any], path: str = "<dict>") -> Scenario:
             raise ScenarioError(f"graph.leader[{k}]: agent {e[0]!r} is not among {sorted(ids)}")
         b[e[0]] = _num(f"graph.leader[{k}] b_i", e[1], positive=True)
     check_graph(sorted(ids), edges, b)
+
+    bus_table = raw.get("bus", {})
+    if not isinstance(bus_table, dict):
+        raise ScenarioError("[bus] must be a table")
+    bad = sorted(set(bus_table) - BUS_KEYS)
+    if bad:
+        raise ScenarioError(f"bus: unknown key(s) {bad}; known: {sorted(BUS_KEYS)}")
+    try:
+        StalenessPolicy(raw.get("staleness", {}))
+        FaultPlan.from_config(raw.get("faults", []), 0)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from exc
 
     sc = Scenario(
         name=str(raw.get("name", Path(path).stem)),
@@ -338,8 +374,9 @@ def from_dict(raw: dict[str, Any], path: str = "<dict>") -> Scenario:
     return sc
 
 
-def check_graph(ids: Sequence[int], edges: Mapping[tuple[int, int], float],
-                b: Mapping[int, float]) -> None:
+def check_graph(
+    ids: Sequence[int], edges: Mapping[tuple[int, int], float], b: Mapping[int, float]
+) -> None:
     """Assumption 3: the follower graph is connected and at least one follower hears the leader."""
     if not b:
         raise ScenarioError("graph.leader: no follower is linked to the leader (Assumption 3)")

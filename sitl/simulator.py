@@ -55,16 +55,37 @@ class Trace:
         return y, y0
 
     def save(self, path: str) -> None:
-        np.savez_compressed(path, ids=np.array(self.ids), t=self.t, x=self.x, x_hat=self.x_hat,
-                            y0=self.y0, u=self.u, d=self.d, d_hat=self.d_hat,
-                            n=self.n, m=self.m, steps_done=self.steps_done)
+        np.savez_compressed(
+            path,
+            ids=np.array(self.ids),
+            t=self.t,
+            x=self.x,
+            x_hat=self.x_hat,
+            y0=self.y0,
+            u=self.u,
+            d=self.d,
+            d_hat=self.d_hat,
+            n=self.n,
+            m=self.m,
+            steps_done=self.steps_done,
+        )
 
     @classmethod
     def load(cls, path: str) -> Trace:
         z = np.load(path)
-        return cls(ids=[int(i) for i in z["ids"]], t=z["t"], x=z["x"], x_hat=z["x_hat"],
-                   y0=z["y0"], u=z["u"], d=z["d"], d_hat=z["d_hat"], n=int(z["n"]),
-                   m=int(z["m"]), steps_done=int(z["steps_done"]))
+        return cls(
+            ids=[int(i) for i in z["ids"]],
+            t=z["t"],
+            x=z["x"],
+            x_hat=z["x_hat"],
+            y0=z["y0"],
+            u=z["u"],
+            d=z["d"],
+            d_hat=z["d_hat"],
+            n=int(z["n"]),
+            m=int(z["m"]),
+            steps_done=int(z["steps_done"]),
+        )
 
 
 @dataclass
@@ -82,10 +103,14 @@ class InProcessSimulator:
         policy = StalenessPolicy(sc.staleness)
         self.ids = sc.agent_ids
         self.nodes = {
-            i: AgentNode(sc.make_agent(i), self.faults, policy, sc.agent_spec(i).extra.get("offset"))
+            i: AgentNode(
+                sc.make_agent(i), self.faults, policy, sc.agent_spec(i).extra.get("offset")
+            )
             for i in self.ids
         }
-        self.plant = Plant([sc.models[i] for i in self.ids], [sc.agent_spec(i).x0 for i in self.ids])
+        self.plant = Plant(
+            [sc.models[i] for i in self.ids], [sc.agent_spec(i).x0 for i in self.ids]
+        )
         self.leader = sc.leader()
         self.cmd_decoder = Decoder(sc.n, sc.m)
         self.neighbours = {i: list(sc.neighbours(i)) for i in self.ids}
@@ -95,10 +120,18 @@ class InProcessSimulator:
         sc, ids, nodes, plant = self.sc, self.ids, self.nodes, self.plant
         n, m, dt, steps = sc.n, sc.m, sc.dt, sc.steps
         N = len(ids)
-        tr = Trace(ids=list(ids), t=np.arange(steps + 1) * dt,
-                   x=np.full((steps + 1, N, m * n), np.nan), x_hat=np.full((steps + 1, N, m * n), np.nan),
-                   y0=np.zeros((steps + 1, m * (n + 1))), u=np.zeros((steps + 1, N, m)),
-                   d=np.zeros((steps + 1, N, m)), d_hat=np.zeros((steps + 1, N, m)), n=n, m=m)
+        tr = Trace(
+            ids=list(ids),
+            t=np.arange(steps + 1) * dt,
+            x=np.full((steps + 1, N, m * n), np.nan),
+            x_hat=np.full((steps + 1, N, m * n), np.nan),
+            y0=np.zeros((steps + 1, m * (n + 1))),
+            u=np.zeros((steps + 1, N, m)),
+            d=np.zeros((steps + 1, N, m)),
+            d_hat=np.zeros((steps + 1, N, m)),
+            n=n,
+            m=m,
+        )
         ref = [0.0] * (m * (n + 1))
         u_applied = [[0.0] * m for _ in ids]
         diverged = False
@@ -108,7 +141,7 @@ class InProcessSimulator:
             t = k * dt
             self.leader.derivatives(t, ref)
             tr.y0[k] = ref
-            for q, i in enumerate(ids):
+            for q in range(N):
                 tr.x[k, q] = plant.x[q]
             if k == steps:
                 break
@@ -139,7 +172,7 @@ class InProcessSimulator:
                 tr.d_hat[k, q] = c.d_hat
                 model = sc.models[i]
                 for a in range(m):
-                    xa = plant.x[q][a * n:(a + 1) * n]
+                    xa = plant.x[q][a * n : (a + 1) * n]
                     tr.d[k, q, a] = model.d(xa, t) if m == 1 else model.d(xa, t, a)
             try:
                 plant.step(t, u_applied, dt)
@@ -163,8 +196,18 @@ class InProcessSimulator:
             off = np.array([nodes[i].offset for i in ids])
             y = y - off[None, :, :]
         metrics = compute_metrics(
-            scenario=sc.name, mode="inproc", ids=ids, t=tr.t, y=y, y0=y0, u=tr.u,
-            edges=sc.edges, b=sc.b, window=sc.rms_window, steps=tr.steps_done, diverged=diverged,
+            scenario=sc.name,
+            mode="inproc",
+            ids=ids,
+            t=tr.t,
+            y=y,
+            y0=y0,
+            u=tr.u,
+            edges=sc.edges,
+            b=sc.b,
+            window=sc.rms_window,
+            steps=tr.steps_done,
+            diverged=diverged,
             extra={
                 "dt": dt,
                 "wall_s": wall,

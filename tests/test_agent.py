@@ -192,12 +192,6 @@ def test_a_law_producing_a_non_finite_u_outputs_u_safe_and_recovers(attr, value)
     assert c.numeric_faults == faults
 
 
-@pytest.mark.xfail(
-    reason="BarrierConsensusLaw.update divides by deg * g in plain Python floats: g(x) = 0 "
-    "raises ZeroDivisionError out of act() instead of a counted numeric fault",
-    raises=ZeroDivisionError,
-    strict=True,
-)
 def test_a_model_with_g_zero_is_a_counted_fault_not_an_exception():
     model = Fragile()
     c = AgentController(1, model, params(), {2: 1.0}, 1.0, DT, s_d0=0.1, u_safe=0.0)
@@ -232,7 +226,9 @@ def test_hold_is_the_brake_formula_and_is_counted_once():
     c.sense(3 * DT)
     c.act(3 * DT, inputs.slots, inputs.leader)
     assert not c.holding
-    assert c.laws[0].int_chi == pytest.approx(DT * c.laws[0].chi)  # law restarted clean
+    law = c.laws[0]
+    # The law restarted clean: its first step after the hold has s = 0.
+    assert law.s == 0.0
 
 
 def test_hold_brings_a_moving_double_integrator_to_rest():

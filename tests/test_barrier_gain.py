@@ -22,13 +22,24 @@ def test_starts_adaptive_at_k0():
     assert (g.phase, g.gain, g.barrier_exits, g.overshoots) == (ADAPTIVE, K0, 0, 0)
 
 
-@pytest.mark.parametrize("sigma", [0.5, -0.5, 3.0, 1e-4, -2e-3])
+@pytest.mark.parametrize("sigma", [0.5, -0.5, 3.0, 0.02, -0.03])
 def test_adaptive_phase_grows_like_kbar_abs_sigma_dt(sigma):
     g = gain()
     for k in range(1, 101):
         # (8): K_a' = K_bar |sigma|, forward Euler; no sign change, so no switch.
         assert g.update(sigma, DT) == pytest.approx(K0 + k * RATE * abs(sigma) * DT, rel=1e-12)
         assert g.phase == ADAPTIVE
+
+
+@pytest.mark.parametrize("sigma", [1e-4, -2e-3, 0.5 * OMEGA])
+def test_settling_inside_the_entry_band_without_a_sign_change_starts_the_barrier_phase(sigma):
+    # t_bar without a zero crossing: sigma held at a one-sided equilibrium inside the band.
+    g = gain()
+    g.update(0.5, DT)
+    assert g.phase == ADAPTIVE
+    k = g.update(sigma, DT)
+    assert g.phase == BARRIER
+    assert k == pytest.approx(OMEGA * P / (OMEGA - abs(sigma)), rel=1e-12)
 
 
 def test_adaptive_phase_integrates_a_varying_sigma():

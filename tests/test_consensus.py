@@ -47,7 +47,7 @@ def leader(y, stamp: float = 0.0) -> LeaderSlot:
 
 
 def errors_at(errors: ConsensusErrors, x, slots, ld: LeaderSlot, now: float) -> list[float]:
-    """One call of the errors; the agent's own nu only matters to the "relative" mode."""
+    """One call of the errors (the agent's own nu is not used by these modes)."""
     return errors.update(x, 0.0, slots, ld, now)
 
 
@@ -320,7 +320,7 @@ def test_predict_does_not_modify_the_slot():
     assert slot.x == [1.0, 2.0, 3.0] and slot.nu == [4.0]
 
 
-@pytest.mark.parametrize("name", ["none", "predict"])
+@pytest.mark.parametrize("name", ["none", "predict", "observer"])
 @pytest.mark.parametrize("cls", [BarrierConsensusLaw, LinearConsensusLaw])
 def test_law_compensation_setting_reaches_the_errors(cls, name):
     law = cls(params(compensation=name), [1.0], 0.0, DT)
@@ -329,31 +329,70 @@ def test_law_compensation_setting_reaches_the_errors(cls, name):
     assert cls(params(), [1.0], 0.0, DT).errors.compensation != "none"
 
 
-def test_relative_mode_is_exact_when_the_relative_motion_is_a_polynomial_of_degree_n():
-    # Own motion sin(t) (anything smooth), neighbour = own + a cubic q(t), sampled 5 steps
-    # late: only r = x_i - x_j = -q is extrapolated, and a cubic is exact for n = 3.
-    q = [0.4, -0.3, 0.2, 0.1]
+def test_observer_mode_uses_the_neighbours_leader_estimate_predicted_to_now():
+    # A neighbour sampled 5 steps late that sends its leader estimate v (y0..y0^(n+1) of a
+    # polynomial of degree n+1): the error compares the agent's *current* state with v
+    # predicted to now, which Taylor does exactly for that degree.
+    q = [0.4, -0.3, 0.2, 0.1, 0.05]
     delay, w = 5, 2.0
-    rel = ConsensusErrors(N, b=0.0, degree=w, compensation="relative")
-
-    def own(t):
-        return [math.sin(t), math.cos(t), -math.sin(t)], -math.cos(t)
-
-    def other(t):
-        x, nu = own(t)
-        qs = poly_state(q, t, N)
-        return [x[k] + qs[k] for k in range(N)], nu + qs[N]
-
+    obs = ConsensusErrors(N, b=0.0, degree=w, compensation="observer")
     checked = 0
     for k in range(60):
         now = k * DT
-        x, nu = own(now)
+        x = [math.sin(now), math.cos(now), -math.sin(now)]
         stamp = max(0, k - delay) * DT
-        xj, nuj = other(stamp)
-        e = rel.update(x, nu, [neighbour(2, w, xj, nuj, stamp=stamp)], LeaderSlot(N), now)
+        slot = neighbour(2, w, [9.0, 9.0, 9.0], nu=9.0, stamp=stamp)  # its x is not used
+        slot.v[:] = poly_state(q, stamp, N + 1)
+        slot.v_valid = True
+        e = obs.update(x, 0.0, [slot], LeaderSlot(N), now)
         if k >= delay:
-            xj_now, nuj_now = other(now)
-            assert e == pytest.approx([w * (x[m] - xj_now[m]) for m in range(N)], abs=1e-9)
-            assert rel.nu_sum == pytest.approx(w * nuj_now, abs=1e-9)
+            v_now = poly_state(q, now, N + 1)
+            assert e == pytest.approx([w * (x[m] - v_now[m]) for m in range(N)], abs=1e-12)
+            assert obs.nu_sum == pytest.approx(w * v_now[N], abs=1e-12)
             checked += 1
     assert checked == 55
+
+
+def test_observer_mode_uses_a_fresh_sample_as_it_is():
+    # stamp == now: the paper's law, whatever the neighbour's leader estimate says.
+    obs = ConsensusErrors(N, b=0.0, degree=1.0, compensation="observer")
+    slot = neighbour(2, 1.0, [0.5, 1.0, 1.0], nu=0.25, stamp=1.0)
+    slot.v[:] = [7.0] * (N + 2)
+    slot.v_valid = True
+    e = obs.update([1.0, 2.0, 3.0], 0.0, [slot], LeaderSlot(N), now=1.0)
+    assert e == [0.5, 1.0, 2.0]
+    assert obs.nu_sum == 0.25
+
+
+def test_leader_estimate_has_the_leader_as_fixed_point_on_a_delayed_ring():
+    # Ring 1-2-3-4-1, b = (1, 1, 0, 0), every link 3 steps late, a polynomial leader of
+    # degree n+1: the Jacobi sweep converges to v_i = y0 for every agent (Lemma 1).
+    q = [0.3, 0.2, -0.1, 0.05, 0.01]
+    ids = [1, 2, 3, 4]
+    nbrs = {1: [2, 4], 2: [1, 3], 3: [2, 4], 4: [3, 1]}
+    b = {1: 1.0, 2: 1.0, 3: 0.0, 4: 0.0}
+    est = {i: ConsensusErrors(N, b[i], 2.0 + b[i], compensation="observer") for i in ids}
+    v = {i: [0.0] * (N + 2) for i in ids}
+    valid = {i: False for i in ids}
+    history: list[dict] = []
+    delay = 3
+    for k in range(400):
+        now = k * DT
+        old = history[k - delay] if k >= delay else None
+        t_ref = max(0.0, now - delay * DT)
+        ld = leader(poly_state(q, t_ref, N), stamp=t_ref)
+        for i in ids:
+            slots = []
+            if old is not None:
+                for j in nbrs[i]:
+                    if old["valid"][j]:
+                        s = neighbour(j, 1.0, [0.0] * N, 0.0, stamp=old["t"])
+                        s.v[:] = old["v"][j]
+                        s.v_valid = True
+                        slots.append(s)
+            valid[i] = est[i].leader_estimate(slots, ld, now, v[i]) or valid[i]
+        history.append({"t": now, "v": {i: list(v[i]) for i in ids}, "valid": dict(valid)})
+    y_now = poly_state(q, 399 * DT, N + 1)
+    for i in ids:
+        assert valid[i]
+        assert v[i][: N + 1] == pytest.approx(y_now[: N + 1], abs=1e-6)

@@ -119,12 +119,6 @@ def test_s_d_crossing_zero_switches_to_the_barrier_phase(name):
     assert dob.gain.phase == BARRIER
 
 
-@pytest.mark.xfail(
-    reason="t_bar is a strict sign change of s_d: with tanh(a s_d), a disturbance that keeps the "
-    "equilibrium s_d = atanh(-d/K)/a on the side of s_d(0) never crosses zero, so the observer "
-    "never leaves the adaptive phase and K_a grows without bound (~sqrt(t))",
-    strict=True,
-)
 def test_a_disturbance_that_keeps_s_d_on_one_side_still_reaches_the_barrier_phase():
     # s_d(0) = 0.1 > 0 and d = -3: s_d' = -K tanh(a s_d) + 3 settles at s_d ~ +0.003 > 0.
     rows, dob = run_scalar(SCALAR_DISTURBANCES["negative constant"], seconds=8.0)

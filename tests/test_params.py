@@ -251,11 +251,6 @@ def test_parameter_error_is_a_value_error():
     assert issubclass(ParameterError, ValueError)
 
 
-@pytest.mark.xfail(
-    reason="ControllerParams(n=0) reaches beta[-1] on an empty tuple: IndexError",
-    raises=IndexError,
-    strict=True,
-)
 def test_direct_construction_with_order_zero_is_a_parameter_error():
     with pytest.raises(ParameterError):
         ControllerParams(n=0, alpha=(), beta=())
@@ -308,11 +303,6 @@ def test_is_hurwitz_on_polynomials_built_from_chosen_roots(pairs, unstable, bad_
     assert is_hurwitz(poly_from_roots(roots)) is (not unstable)
 
 
-@pytest.mark.xfail(
-    reason="is_hurwitz takes np.roots real parts < 0 literally: (s+1)(s^2+1) has roots -8e-16 +- i "
-    "and is reported Hurwitz; a marginal alpha is accepted",
-    strict=True,
-)
 def test_marginally_stable_polynomial_is_not_hurwitz():
     # s^3 + s^2 + s + 1 = (s + 1)(s^2 + 1): a3 a2 = a1, undamped pair at +-i.
     assert not is_hurwitz((1.0, 1.0, 1.0))

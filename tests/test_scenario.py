@@ -329,11 +329,6 @@ def test_unknown_staleness_key_is_rejected_before_the_first_step():
         InProcessSimulator(from_dict(data))
 
 
-@pytest.mark.xfail(
-    reason="sitl.scenario.from_dict stores [bus] unvalidated and tools.processes reads it with "
-    ".get(): a misspelt bus key (e.g. 'lsiten') is silently ignored",
-    strict=True,
-)
 def test_unknown_bus_key_is_rejected():
     with pytest.raises(ScenarioError, match="lsiten"):
         from_dict(mutate(["bus", "lsiten"], ["tcp/127.0.0.1:7447"]))

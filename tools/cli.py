@@ -8,8 +8,20 @@ import sys
 from collections.abc import Sequence
 
 # Subcommand modules; each has add_parser(subparsers) and sets args.func.
-COMMANDS = ("sim", "run", "plant", "leader", "agent", "record", "report", "sweep", "bench",
-            "certs", "demo", "vehicle")
+COMMANDS = (
+    "sim",
+    "run",
+    "plant",
+    "leader",
+    "agent",
+    "record",
+    "report",
+    "sweep",
+    "bench",
+    "certs",
+    "demo",
+    "vehicle",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

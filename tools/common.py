@@ -15,9 +15,15 @@ from sitl.scenario import Scenario, ScenarioError, load
 
 def add_scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="scenario TOML file, or a built-in name (paper_case1)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario key, TOML value syntax (repeatable), "
-                        "e.g. --set observer.eps=0.001 --set 'controller.law=\"linear\"'")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario key, TOML value syntax (repeatable), "
+        "e.g. --set observer.eps=0.001 --set 'controller.law=\"linear\"'",
+    )
 
 
 def add_fault_args(p: argparse.ArgumentParser) -> None:
@@ -35,9 +41,12 @@ def load_scenario(args: argparse.Namespace) -> Scenario:
 
 def fault_plan(sc: Scenario, args: argparse.Namespace) -> FaultPlan:
     tables = list(sc.faults)
-    tables += cli_faults(getattr(args, "latency", None), getattr(args, "jitter", None),
-                         getattr(args, "loss", None), jitter_model=getattr(args, "jitter_model",
-                                                                           "uniform"))
+    tables += cli_faults(
+        getattr(args, "latency", None),
+        getattr(args, "jitter", None),
+        getattr(args, "loss", None),
+        jitter_model=getattr(args, "jitter_model", "uniform"),
+    )
     return FaultPlan.from_config(tables, getattr(args, "seed", 0))
 
 
@@ -66,12 +75,20 @@ def metrics_table(metrics: dict[str, Any]) -> str:
     ids = metrics["agents"]
     rows = [("agent", "rms_tracking", "rms_consensus", "max_abs_u")]
     for k, aid in enumerate(ids):
-        rows.append((str(aid), fmt(metrics["rms_tracking"][k]), fmt(metrics["rms_consensus"][k]),
-                     fmt(metrics["max_abs_u"][k] if metrics["max_abs_u"] else None)))
+        rows.append(
+            (
+                str(aid),
+                fmt(metrics["rms_tracking"][k]),
+                fmt(metrics["rms_consensus"][k]),
+                fmt(metrics["max_abs_u"][k] if metrics["max_abs_u"] else None),
+            )
+        )
     widths = [max(len(r[c]) for r in rows) for c in range(4)]
     lines = ["  ".join(cell.rjust(w) for cell, w in zip(r, widths, strict=True)) for r in rows]
-    head = (f"{metrics['scenario']} ({metrics['mode']}): window {metrics['window']}, "
-            f"{metrics['steps']} steps, diverged={metrics['diverged']}")
+    head = (
+        f"{metrics['scenario']} ({metrics['mode']}): window {metrics['window']}, "
+        f"{metrics['steps']} steps, diverged={metrics['diverged']}"
+    )
     return "\n".join([head, *lines])
 
 
@@ -120,9 +137,21 @@ def parse_ids(text: str) -> list[int]:
     try:
         ids = [int(v) for v in text.split(",") if v.strip()]
     except ValueError as exc:
-        raise ScenarioError(f"agent list {text!r} must be comma-separated ints, e.g. 1,2,3") from exc
+        raise ScenarioError(
+            f"agent list {text!r} must be comma-separated ints, e.g. 1,2,3"
+        ) from exc
     return ids
 
 
-__all__: Sequence[str] = ["add_scenario_args", "add_fault_args", "load_scenario", "fault_plan",
-                          "out_dir", "write_json", "metrics_table", "Progress", "fail", "fmt"]
+__all__: Sequence[str] = [
+    "add_scenario_args",
+    "add_fault_args",
+    "load_scenario",
+    "fault_plan",
+    "out_dir",
+    "write_json",
+    "metrics_table",
+    "Progress",
+    "fail",
+    "fmt",
+]

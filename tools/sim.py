@@ -8,13 +8,24 @@ import logging
 
 from sitl.simulator import InProcessSimulator
 
-from .common import (Progress, add_fault_args, add_scenario_args, fault_plan, load_scenario,
-                     metrics_table, out_dir, write_json)
+from .common import (
+    Progress,
+    add_fault_args,
+    add_scenario_args,
+    fault_plan,
+    load_scenario,
+    metrics_table,
+    out_dir,
+    write_json,
+)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("sim", help="run a scenario in-process (plant, leader, agents, one process)",
-                       description=__doc__)
+    p = sub.add_parser(
+        "sim",
+        help="run a scenario in-process (plant, leader, agents, one process)",
+        description=__doc__,
+    )
     add_scenario_args(p)
     add_fault_args(p)
     p.add_argument("--out", default=None, help="folder for metrics.json and trace.npz")
