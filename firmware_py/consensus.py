@@ -83,7 +83,6 @@ class ConsensusErrors:
         "_rate_top",
         "_rate_valid",
         "nu_change",
-        "_raw_nu_prev",
     )
 
     def __init__(
@@ -114,15 +113,14 @@ class ConsensusErrors:
         self._xj = [0.0] * (n + 2)
         self._vj = [0.0] * (n + 2)
         self._acc = [0.0] * (n + 2)
-        self._raw_top_prev: dict[int, float] = {}
-        self._raw_nu_prev: dict[int, float] = {}
+        # Per neighbour id (-1: the leader): [x_j,n, nu_j] of the last raw sample.
+        self._raw_top_prev: dict[int, list[float]] = {}
         self.nu_change = 0.0
         self.reset()
 
     def reset(self) -> None:
         self._x_top_prev = math.nan
         self._raw_top_prev.clear()
-        self._raw_nu_prev.clear()
         self.nu_change = 0.0
         self._rate_stamp = -math.inf
         self._rate_top = 0.0
@@ -161,14 +159,16 @@ class ConsensusErrors:
             if comp == "none" or tau <= 0.0:
                 for k in range(n):
                     e[k] += w * (x[k] - sx[base + k])
-                nu_sum += w * slot.nu[axis]
-                xj_top = sx[base + nm1]
-                prev = raw_prev.get(slot.agent_id, xj_top)
-                raw_prev[slot.agent_id] = xj_top
                 nuj = slot.nu[axis]
-                nu_change += w * (nuj - self._raw_nu_prev.get(slot.agent_id, nuj))
-                self._raw_nu_prev[slot.agent_id] = nuj
-                top_prev += w * (x_top_prev - prev)
+                nu_sum += w * nuj
+                xj_top = sx[base + nm1]
+                hist = raw_prev.get(slot.agent_id)
+                if hist is None:  # first sample of this neighbour: no jump, no change
+                    hist = raw_prev[slot.agent_id] = [xj_top, nuj]
+                top_prev += w * (x_top_prev - hist[0])
+                nu_change += w * (nuj - hist[1])
+                hist[0] = xj_top
+                hist[1] = nuj
             else:
                 vb = axis * (n + 2)
                 if comp == "observer" and slot.v_valid:
@@ -189,7 +189,8 @@ class ConsensusErrors:
                     e[k] += w * (x[k] - xj[k])
                 nu_sum += w * xj[n]
                 top_prev += w * (x_top_prev - prev)
-                raw_prev.pop(slot.agent_id, None)
+                if raw_prev:
+                    raw_prev.pop(slot.agent_id, None)
             deg += w
         if b > 0.0:
             yl = self._vj
@@ -203,9 +204,11 @@ class ConsensusErrors:
                 prev = _taylor_at(yl, n + 2, tau - dt if tau > dt else 0.0, nm1)
                 _taylor_in_place(yl, n + 2, tau)
             else:
-                key = -1  # the leader's slot in the raw history
-                prev = raw_prev.get(key, yl[nm1])
-                raw_prev[key] = yl[nm1]
+                hist = raw_prev.get(-1)  # the leader's entry in the raw history
+                if hist is None:
+                    hist = raw_prev[-1] = [yl[nm1], 0.0]
+                prev = hist[0]
+                hist[0] = yl[nm1]
             for k in range(n):
                 e[k] += b * (x[k] - yl[k])
             top_prev += b * (x_top_prev - prev)

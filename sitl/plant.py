@@ -24,32 +24,41 @@ def dynamics(
 
 
 class Plant:
-    """The true states of N agents, advanced by RK4 with each input held over the step."""
+    """The true states of N agents, advanced by RK4 with each input held over the step.
+
+    ``d_last[i][a]`` is the true disturbance at the start of the last step (the
+    first RK4 stage's), for the record.
+    """
 
     def __init__(self, models: Sequence[Model], x0: Sequence[Sequence[float]]) -> None:
         self.models = list(models)
         self.x: list[list[float]] = []
+        self._axes: list[int] = []
         for i, (model, x) in enumerate(zip(self.models, x0, strict=True)):
             m = int(getattr(model, "m", 1))
             if len(x) != model.n * m:
                 raise ValueError(f"agent {i}: x0 needs {model.n * m} values, got {len(x)}")
             self.x.append([float(v) for v in x])
+            self._axes.append(m)
+        self.d_last = [[0.0] * m for m in self._axes]
         nmax = max(m.n for m in self.models)
         self._k = [[0.0] * nmax for _ in range(4)]
-        self._tmp = [0.0] * nmax
         self._xa = [0.0] * nmax
+        self._tmp = [0.0] * nmax
 
     def step(self, t: float, u: Sequence[Sequence[float]], dt: float) -> None:
         """Advance every agent from t to t + dt with u[i][axis] held."""
         for i, model in enumerate(self.models):
             n = model.n
             x = self.x[i]
-            for a in range(int(getattr(model, "m", 1))):
-                self._rk4_axis(model, x, a * n, n, t, u[i][a], dt, a)
+            m = self._axes[i]
+            for a in range(m):
+                self.d_last[i][a] = self._rk4_axis(model, m, x, a * n, n, t, u[i][a], dt, a)
 
     def _rk4_axis(
         self,
         model: Model,
+        m: int,
         x: list[float],
         base: int,
         n: int,
@@ -57,19 +66,38 @@ class Plant:
         u: float,
         dt: float,
         axis: int,
-    ) -> None:
-        k1, k2, k3, k4 = (self._k[j][:n] for j in range(4))
-        xa = [x[base + k] for k in range(n)]
-        tmp = [0.0] * n
-        dynamics(t, xa, u, model, k1, axis)
+    ) -> float:
+        k1, k2, k3, k4 = self._k
+        xa, tmp = self._xa, self._tmp
+        if len(xa) != n:  # agents of different orders share the buffers
+            xa, tmp = xa[:n], tmp[:n]
         for k in range(n):
-            tmp[k] = xa[k] + 0.5 * dt * k1[k]
-        dynamics(t + 0.5 * dt, tmp, u, model, k2, axis)
+            xa[k] = x[base + k]
+        f, g, dist = model.f, model.g, model.d
+        half = 0.5 * dt
+        # Stage 1..4 of RK4, written out: (1) is a chain of integrators.
+        d1 = dist(xa, t) if m == 1 else dist(xa, t, axis)
+        for k in range(n - 1):
+            k1[k] = xa[k + 1]
+        k1[n - 1] = f(xa) + g(xa) * u + d1
         for k in range(n):
-            tmp[k] = xa[k] + 0.5 * dt * k2[k]
-        dynamics(t + 0.5 * dt, tmp, u, model, k3, axis)
+            tmp[k] = xa[k] + half * k1[k]
+        th = t + half
+        for k in range(n - 1):
+            k2[k] = tmp[k + 1]
+        k2[n - 1] = f(tmp) + g(tmp) * u + (dist(tmp, th) if m == 1 else dist(tmp, th, axis))
+        for k in range(n):
+            tmp[k] = xa[k] + half * k2[k]
+        for k in range(n - 1):
+            k3[k] = tmp[k + 1]
+        k3[n - 1] = f(tmp) + g(tmp) * u + (dist(tmp, th) if m == 1 else dist(tmp, th, axis))
         for k in range(n):
             tmp[k] = xa[k] + dt * k3[k]
-        dynamics(t + dt, tmp, u, model, k4, axis)
+        t1 = t + dt
+        for k in range(n - 1):
+            k4[k] = tmp[k + 1]
+        k4[n - 1] = f(tmp) + g(tmp) * u + (dist(tmp, t1) if m == 1 else dist(tmp, t1, axis))
+        sixth = dt / 6.0
         for k in range(n):
-            x[base + k] = xa[k] + dt / 6.0 * (k1[k] + 2.0 * k2[k] + 2.0 * k3[k] + k4[k])
+            x[base + k] = xa[k] + sixth * (k1[k] + 2.0 * k2[k] + 2.0 * k3[k] + k4[k])
+        return d1

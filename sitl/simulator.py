@@ -134,62 +134,76 @@ class InProcessSimulator:
         )
         ref = [0.0] * (m * (n + 1))
         u_applied = [[0.0] * m for _ in ids]
+        zero_u = [0.0] * m
+        node_list = [nodes[i] for i in ids]
+        controllers = [node.controller for node in node_list]
+        listeners = [[nodes[j] for j in self.listeners[i]] for i in ids]
+        hears_leader = [node.hears_leader for node in node_list]
+        # Rows are collected in lists and turned into arrays once (numpy item
+        # assignment per step costs more than the step itself).
+        rec_x, rec_xh, rec_y0, rec_u, rec_d, rec_dh = [], [], [], [], [], []
+        parse_cmd = self.cmd_decoder.parse_cmd
         diverged = False
         wall0 = time.perf_counter()
         report_every = max(1, steps // 100)
-        for k in range(steps + 1):
+        for k in range(steps):
             t = k * dt
             self.leader.derivatives(t, ref)
-            tr.y0[k] = ref
-            for q in range(N):
-                tr.x[k, q] = plant.x[q]
-            if k == steps:
-                break
+            rec_y0.append(list(ref))
+            rec_x.append([v for x in plant.x for v in x])
             ref_payload = encode_ref(k + 1, t, k, ref)
-            for q, i in enumerate(ids):
-                node = nodes[i]
-                node.receive_ref(ref_payload, t)
-                node.receive_meas(encode_meas(i, k + 1, t, k, plant.x[q]), t)
+            for q, node in enumerate(node_list):
+                if hears_leader[q]:  # b_i = 0: the reference is not this agent's input
+                    node.receive_ref(ref_payload, t)
+                node.receive_meas(encode_meas(ids[q], k + 1, t, k, plant.x[q]), t)
             # Phase 1: every agent publishes before any agent acts.
-            for i in ids:
-                payload = nodes[i].sense(t, k)
-                for j in self.listeners[i]:
-                    nodes[j].receive_state(i, payload, t)
-            for i in ids:
-                nodes[i].deliver(t)
+            for q, node in enumerate(node_list):
+                payload = node.sense(t, k)
+                sender = ids[q]
+                for other in listeners[q]:
+                    other.receive_state(sender, payload, t)
+            for node in node_list:
+                node.deliver(t)
             # Phase 2.
-            for q, i in enumerate(ids):
-                node = nodes[i]
-                cmd = node.act(t, k)
-                fields = self.cmd_decoder.parse_cmd(cmd, i)
-                if fields is None:  # a non-finite u never reaches the plant
-                    u_applied[q][:] = [0.0] * m
-                else:
-                    u_applied[q][:] = fields[3]
-                c = node.controller
-                tr.x_hat[k, q] = c.state
-                tr.u[k, q] = u_applied[q]
-                tr.d_hat[k, q] = c.d_hat
-                model = sc.models[i]
-                for a in range(m):
-                    xa = plant.x[q][a * n : (a + 1) * n]
-                    tr.d[k, q, a] = model.d(xa, t) if m == 1 else model.d(xa, t, a)
+            row_xh, row_u, row_dh = [], [], []
+            for q, node in enumerate(node_list):
+                fields = parse_cmd(node.act(t, k), ids[q])
+                # A rejected (e.g. non-finite) command never reaches the plant.
+                u_applied[q][:] = zero_u if fields is None else fields[3]
+                c = controllers[q]
+                row_xh.extend(c.state)
+                row_u.extend(u_applied[q])
+                row_dh.extend(c.d_hat)
+            rec_xh.append(row_xh)
+            rec_u.append(row_u)
+            rec_dh.append(row_dh)
             try:
                 plant.step(t, u_applied, dt)
             except (OverflowError, ValueError, ZeroDivisionError):
                 diverged = True
+            rec_d.append([v for d in plant.d_last for v in d])
             if diverged or not all(
                 math.isfinite(v) and abs(v) < DIVERGENCE_BOUND for x in plant.x for v in x
             ):
                 diverged = True
-                tr.steps_done = k + 1
                 break
             if progress is not None and k % report_every == 0:
                 progress(k, steps)
-        else:  # pragma: no cover - loop always breaks at k == steps
-            pass
+        done = len(rec_u)
         if not diverged:
-            tr.steps_done = steps
+            t = steps * dt
+            rec_y0.append(list(self.leader.derivatives(t, ref)))
+            rec_x.append([v for x in plant.x for v in x])
+        with np.errstate(all="ignore"):
+            rows = len(rec_x)
+            tr.x[:rows] = np.array(rec_x, dtype=float).reshape(rows, N, m * n)
+            tr.y0[:rows] = np.array(rec_y0, dtype=float)
+            if done:
+                tr.x_hat[:done] = np.array(rec_xh, dtype=float).reshape(done, N, m * n)
+                tr.u[:done] = np.array(rec_u, dtype=float).reshape(done, N, m)
+                tr.d_hat[:done] = np.array(rec_dh, dtype=float).reshape(done, N, m)
+                tr.d[:done] = np.array(rec_d, dtype=float).reshape(done, N, m)
+        tr.steps_done = done
         wall = time.perf_counter() - wall0
         y, y0 = tr.outputs()
         if sc.agents and any(a.extra.get("offset") for a in sc.agents):
