@@ -1,0 +1,59 @@
+"""Acceptance of the firmware against the paper's own numbers (issue 2, "Done when").
+
+Each case is a full 15 s, 1 kHz in-process run of the shipped scenario, exactly
+what ``swarm sim sitl/scenarios/paper_case1.toml`` does; the four runs go in
+parallel over the cores.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ProcessPoolExecutor
+
+import pytest
+
+from sitl.scenario import load
+from sitl.simulator import InProcessSimulator
+
+RUNS = {
+    "case1": ("paper_case1", ()),
+    "case1_linear": ("paper_case1", ("controller.law=linear",)),
+    "case2_eps0.001": ("paper_case2", ("observer.eps=0.001",)),
+    "case2_eps0.005": ("paper_case2", ("observer.eps=0.005",)),
+}
+
+
+def _metrics(name: str) -> dict:
+    scenario, overrides = RUNS[name]
+    return InProcessSimulator(load(scenario, overrides)).run().metrics
+
+
+@pytest.fixture(scope="module")
+def runs() -> dict[str, dict]:
+    with ProcessPoolExecutor(max_workers=2) as pool:
+        return dict(zip(RUNS, pool.map(_metrics, RUNS), strict=True))
+
+
+def test_case1_every_agent_within_2e_5(runs):
+    m = runs["case1"]
+    assert not m["diverged"]
+    assert m["window_samples"] == 5000  # (103): samples 10001..15000
+    assert max(m["rms_tracking"]) <= 2e-5, m["rms_tracking"]
+    assert max(m["rms_consensus"]) <= 2e-5, m["rms_consensus"]
+
+
+def test_linear_baseline_is_at_least_100_times_worse(runs):
+    proposed, linear = runs["case1"], runs["case1_linear"]
+    assert not linear["diverged"]
+    assert max(linear["rms_tracking"]) >= 100 * max(proposed["rms_tracking"])
+
+
+def test_case2_with_eps_0_001_within_2e_3(runs):
+    m = runs["case2_eps0.001"]
+    assert not m["diverged"]
+    assert max(m["rms_tracking"]) <= 2e-3, m["rms_tracking"]
+
+
+def test_case2_error_bound_shrinks_with_eps(runs):
+    coarse, fine = runs["case2_eps0.005"], runs["case2_eps0.001"]
+    assert not coarse["diverged"]
+    assert max(coarse["rms_tracking"]) > max(fine["rms_tracking"])
