@@ -220,6 +220,26 @@ def resolve_variants(
 # Running
 
 
+def simulate(
+    scenario: str,
+    overrides: Sequence[str] = (),
+    faults: Sequence[dict[str, Any]] = (),
+    seed: int = 0,
+) -> dict[str, Any]:
+    """One in-process run: the scenario's own ``[[faults]]`` plus ``faults`` -> its metrics.json.
+
+    A top-level function, so worker processes (the sweep's, the tests') can run it.
+    """
+    from sitl.simulator import InProcessSimulator
+
+    sc = load(scenario, overrides)
+    plan = FaultPlan.from_config([*sc.faults, *faults], seed)
+    metrics = InProcessSimulator(sc, plan).run().metrics
+    metrics["overrides"] = list(overrides)
+    metrics["seed"] = seed
+    return metrics
+
+
 def run_cell(cell: Cell) -> dict[str, Any]:
     """One simulation -> one CSV row. Never raises: an exception becomes ``error``."""
     row: dict[str, Any] = {
@@ -240,17 +260,17 @@ def run_cell(cell: Cell) -> dict[str, Any]:
     level = agent_log.level
     agent_log.setLevel(logging.ERROR)
     try:
-        from sitl.simulator import InProcessSimulator
-
-        sc = load(cell.scenario, cell.overrides)
-        tables = list(sc.faults) + cli_faults(
-            cell.latency_ms or None,
-            cell.jitter_ms or None,
-            cell.loss or None,
-            jitter_model=cell.jitter_model,
+        metrics = simulate(
+            cell.scenario,
+            cell.overrides,
+            cli_faults(
+                cell.latency_ms or None,
+                cell.jitter_ms or None,
+                cell.loss or None,
+                jitter_model=cell.jitter_model,
+            ),
+            cell.seed,
         )
-        plan = FaultPlan.from_config(tables, cell.seed)
-        metrics = InProcessSimulator(sc, plan).run().metrics
         row.update(summarise(metrics))
     except Exception as exc:  # a crashing cell is a result of the sweep, not its end
         row["error"] = f"{type(exc).__name__}: {exc}"
