@@ -195,8 +195,12 @@ def test_px4_refuses_offboard_without_a_setpoint_stream(open_sims) -> None:
     open_sims.append((sim, client))
     time.sleep(0.3)
     assert client.set_mode(sim, "OFFBOARD") == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
-    send_setpoints(client, sim, 0.5)
-    assert client.set_mode(sim, "OFFBOARD") == mavlink.MAV_RESULT_ACCEPTED
+    # Stream until the vehicle takes OFFBOARD (bounded): on a loaded machine the sim's
+    # clock can see fewer setpoints per wall second than were sent.
+    for _ in range(10):
+        send_setpoints(client, sim, 0.5)
+        if client.set_mode(sim, "OFFBOARD") == mavlink.MAV_RESULT_ACCEPTED:
+            break
     assert sim.truth().mode == "OFFBOARD"
     # Stream stops -> offboard-loss failsafe to hold (COM_OF_LOSS_T).
     hb = client.recv("HEARTBEAT", 4.0, lambda m: mode_name("px4", m.custom_mode) == "AUTO.LOITER")
