@@ -324,28 +324,10 @@ def sig(v: float, beta: float) -> float:
     return 0.0
 
 
-class BarrierConsensusLaw:
-    """(19)-(25): the distributed finite-time adaptive consensus tracking law, one axis."""
+class _ConsensusLaw:
+    """What both laws share: the graph terms of one agent and axis, and its error computer."""
 
-    __slots__ = (
-        "params",
-        "n",
-        "dt",
-        "b",
-        "degree",
-        "errors",
-        "gain",
-        "u_s",
-        "sd_prev",
-        "s",
-        "chi",
-        "u",
-        "_started",
-        "_alpha",
-        "_beta",
-        "_a",
-        "axis",
-    )
+    __slots__ = ("params", "n", "dt", "b", "degree", "errors", "u", "axis", "_alpha")
 
     def __init__(
         self,
@@ -366,12 +348,29 @@ class BarrierConsensusLaw:
         self.errors = ConsensusErrors(
             self.n, b, self.degree, axis, _COMPENSATION[params.compensation], dt
         )
+        self._alpha = params.alpha
+        self.u = 0.0
+
+
+class BarrierConsensusLaw(_ConsensusLaw):
+    """(19)-(25): the distributed finite-time adaptive consensus tracking law, one axis."""
+
+    __slots__ = ("gain", "u_s", "sd_prev", "s", "chi", "_started", "_beta", "_a")
+
+    def __init__(
+        self,
+        params: ControllerParams,
+        neighbour_weights: Sequence[float],
+        b: float,
+        dt: float,
+        axis: int = 0,
+    ) -> None:
+        super().__init__(params, neighbour_weights, b, dt, axis)
         # 2 / (a dt): above it the sampled loop u_s[k+1] = u_s[k] - dt K tanh(a s)
         # overshoots zero every step (its linearisation has gain 1 - a dt K < -1).
         self.gain = BarrierAdaptiveGain(
             params.K[0], params.omega[0], params.p[0], params.K0[0], k_max=2.0 / (params.a * dt)
         )
-        self._alpha = params.alpha
         self._beta = params.beta
         self._a = params.a
         self.reset()
@@ -431,31 +430,10 @@ class BarrierConsensusLaw:
         return u
 
 
-class LinearConsensusLaw:
+class LinearConsensusLaw(_ConsensusLaw):
     """Baseline (note 11): feedback linearisation with f, g and linear consensus gains alpha."""
 
-    __slots__ = ("params", "n", "b", "degree", "errors", "u", "axis", "_alpha")
-
-    def __init__(
-        self,
-        params: ControllerParams,
-        neighbour_weights: Sequence[float],
-        b: float,
-        dt: float,
-        axis: int = 0,
-    ) -> None:
-        self.params = params
-        self.n = params.n
-        self.b = float(b)
-        self.axis = axis
-        self.degree = float(sum(neighbour_weights)) + self.b
-        if self.degree <= 0.0:
-            raise ValueError("an agent needs at least one neighbour or a leader link (b > 0)")
-        self.errors = ConsensusErrors(
-            self.n, b, self.degree, axis, _COMPENSATION[params.compensation], dt
-        )
-        self._alpha = params.alpha
-        self.u = 0.0
+    __slots__ = ()
 
     def reset(self) -> None:
         self.errors.reset()
