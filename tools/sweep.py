@@ -133,7 +133,9 @@ def parse_latencies(text: str) -> list[float]:
         try:
             values.append(parse_duration(spelled, "--latency") * 1e3)
         except ValueError as exc:
-            raise ValueError(f"--latency: item {k + 1} ({item!r}) of {text!r}: {exc}") from exc
+            raise ValueError(
+                f"--latency: item {k + 1} ({item!r}) of {text!r}: {_why(exc)}"
+            ) from exc
     return _ordered(values, "--latency", text)
 
 
@@ -149,8 +151,14 @@ def parse_losses(text: str) -> list[float]:
         try:
             values.append(parse_fraction(spelled, "--loss"))
         except ValueError as exc:
-            raise ValueError(f"--loss: item {k + 1} ({item!r}) of {text!r}: {exc}") from exc
+            raise ValueError(f"--loss: item {k + 1} ({item!r}) of {text!r}: {_why(exc)}") from exc
     return _ordered(values, "--loss", text)
+
+
+def _why(exc: ValueError) -> str:
+    """The parser's reason without its own ``--flag:`` prefix."""
+    text = str(exc)
+    return text.split(": ", 1)[1] if text.startswith("--") and ": " in text else text
 
 
 def _ordered(values: list[float], flag: str, text: str) -> list[float]:
@@ -447,8 +455,7 @@ def plot_heatmaps(
     if hi <= lo:
         hi = lo * 10.0
     norm = LogNorm(vmin=lo, vmax=hi)
-    cmap = plt.get_cmap("viridis").copy()
-    cmap.set_bad("white")
+    cmap = plt.get_cmap("viridis").with_extremes(bad="white")
     nv = len(variants)
     cols = min(nv, 3)
     nrows = math.ceil(nv / cols)
