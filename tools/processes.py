@@ -76,6 +76,8 @@ from sitl.plant import Plant
 from sitl.scenario import Scenario
 from sitl.simulator import Trace
 
+from .fastpath import PolledInbox
+
 log = logging.getLogger("swarm.process")
 
 MODES = ("lockstep", "realtime")
@@ -90,6 +92,7 @@ TRACE_NAME = "trace.npz"
 PARENT_ENV = "SWARM_PARENT_PID"
 _WAIT_SLICE_S = 0.1  # longest sleep between checks of the stop flag
 _PR_SET_PDEATHSIG = 1
+STAMP_WINDOW_S = 0.5  # realtime: inputs stamped further from the receiver's clock are dropped
 
 
 def report_name(role: str, process_id: int) -> str:
@@ -120,6 +123,8 @@ class ProcessOptions:
     phase_s: float = 0.0004  # realtime agents: loop offset after the plant's deadline
     rt_priority: int | None = None  # SCHED_FIFO priority (best effort), before Zenoh's threads
     inbox_limit: int = 100_000
+    secure: Path | None = None  # certificates from `swarm certs`: mTLS client of the hub
+    stamp_window: float = STAMP_WINDOW_S  # realtime: |stamp - own clock| accepted on input
 
 
 def _as_list(value: Any, name: str) -> list[str]:
@@ -195,6 +200,7 @@ def options_from_args(sc: Scenario, args: argparse.Namespace) -> ProcessOptions:
         resend_after=args.resend_after,
         phase_s=ProcessOptions.phase_s if getattr(args, "phase", None) is None else args.phase,
         rt_priority=args.rt_priority or None,
+        secure=Path(args.secure) if getattr(args, "secure", None) else None,
     )
 
 
@@ -265,6 +271,13 @@ def add_process_args(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help="run at SCHED_FIFO priority N (best effort: needs root or CAP_SYS_NICE; Zenoh's "
         "threads inherit it)",
+    )
+    p.add_argument(
+        "--secure",
+        default=None,
+        metavar="DIR",
+        help="mutual TLS with the certificates in DIR (`swarm certs DIR`): connect to the hub "
+        "(--connect tls/HOST:PORT) as a client with this process's own certificate",
     )
     p.add_argument("--out", default=None, help="folder for the final report (and the trace)")
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
@@ -393,6 +406,21 @@ def loop_counters(stats: Any) -> dict[str, int | float]:
     return _clean_counters({k: v for k, v in picked.items() if v is not None})
 
 
+def session_config(
+    opts: ProcessOptions, role: str, process_id: int, agent_ids: Sequence[int]
+) -> Any:
+    """The process's Zenoh config: a meshing peer, or (``--secure``) an mTLS client of the hub."""
+    if opts.secure is None:
+        return make_config(listen=opts.listen, connect=opts.connect)
+    from bus.security import process_name, secure_config_entries
+
+    agent_id = process_id if role == "agent" else None
+    name = process_name(role, agent_id)
+    entries = secure_config_entries(opts.secure, name, opts.ns, role, agent_id, list(agent_ids))
+    # A client listens nowhere and dials only the hub (docs/security.md).
+    return make_config(mode="client", connect=opts.connect, extra=entries)
+
+
 class _Part:
     """What the three processes share: the bus, liveliness, start-up wait, stop, report."""
 
@@ -405,7 +433,10 @@ class _Part:
         self.ns = opts.ns
         self.dt = sc.dt
         self.steps = sc.steps
-        self.inbox = Inbox(opts.inbox_limit)
+        # Realtime: inputs polled from Zenoh ring channels, no GIL on Zenoh's threads.
+        self.inbox: Inbox | PolledInbox = (
+            PolledInbox(opts.inbox_limit) if opts.mode == "realtime" else Inbox(opts.inbox_limit)
+        )
         self.stop = StopFlag()
         self.watcher: LivelinessWatcher | None = None
         self.loop: FixedStepLoop | None = None
@@ -417,6 +448,14 @@ class _Part:
     # Peers whose tokens must be up before the first message (overridden per role).
     def peers(self) -> list[tuple[str, int | None]]:
         return []
+
+    def feed(self, bus: Bus, key: str, kind: str, ident: int) -> None:
+        """Samples on ``key`` into the inbox as ``(kind, ident, payload)``."""
+        if isinstance(self.inbox, PolledInbox):
+            self.inbox.add(bus, key, kind, ident)
+        else:
+            put = self.inbox.put
+            bus.subscribe(key, lambda _k, p: put(kind, ident, p))
 
     def subscribe(self, bus: Bus) -> None:
         raise NotImplementedError
@@ -443,7 +482,11 @@ class _Part:
         die_with_parent()
         if self.opts.rt_priority:
             self._go_realtime(self.opts.rt_priority)
-        config = make_config(listen=self.opts.listen, connect=self.opts.connect)
+        try:
+            config = session_config(self.opts, self.role, self.id, self.sc.agent_ids)
+        except (OSError, ValueError) as exc:  # e.g. a missing certificate
+            log.error("%s: %s", self.name, exc)
+            return 2
         code = EXIT_OK
         bus = Bus(config, ns=self.ns)
         try:
@@ -633,9 +676,8 @@ class PlantProcess(_Part):
         return [("leader", 0), *(("agent", i) for i in self.ids)]
 
     def subscribe(self, bus: Bus) -> None:
-        put = self.inbox.put
         for i in self.ids:
-            bus.subscribe(keys.plant_cmd(self.ns, i), lambda _k, p, i=i: put("cmd", i, p))
+            self.feed(bus, keys.plant_cmd(self.ns, i), "cmd", i)
         self.publishers = {i: bus.publisher(keys.plant_meas(self.ns, i)) for i in self.ids}
 
     # One step's bookkeeping, shared by both modes and identical to sitl.simulator.
@@ -1001,12 +1043,12 @@ class AgentProcess(_Part):
         return peers
 
     def subscribe(self, bus: Bus) -> None:
-        put, ns, i = self.inbox.put, self.ns, self.id
-        bus.subscribe(keys.plant_meas(ns, i), lambda _k, p: put("meas", i, p))
+        ns, i = self.ns, self.id
+        self.feed(bus, keys.plant_meas(ns, i), "meas", i)
         for j in self.neighbours:
-            bus.subscribe(keys.agent_state(ns, j), lambda _k, p, j=j: put("state", j, p))
+            self.feed(bus, keys.agent_state(ns, j), "state", j)
         if self.hears_leader:
-            bus.subscribe(keys.leader_ref(ns), lambda _k, p: put("ref", 0, p))
+            self.feed(bus, keys.leader_ref(ns), "ref", 0)
         self.pub_state = bus.publisher(keys.agent_state(ns, i))
         self.pub_cmd = bus.publisher(keys.plant_cmd(ns, i))
         self.pub_health = bus.publisher(keys.agent_health(ns, i))
@@ -1292,6 +1334,10 @@ def cli_main(role: str, args: argparse.Namespace) -> int:
         return run_plant(sc, opts)
     if role == "leader":
         return run_leader(sc, opts)
+    if getattr(args, "mavlink", None):
+        from .vehicles import run_vehicle_agent  # the agent flies its own vehicle
+
+        return run_vehicle_agent(sc, args.id, opts, args)
     return run_agent(sc, args.id, opts, fault_plan(sc, args))
 
 

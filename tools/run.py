@@ -39,6 +39,7 @@ from typing import IO, Any
 
 from bus import keys
 from bus.codec import Decoder
+from bus.security import HUB_ROLE, secure_config_entries, warn_if_insecure
 from bus.transport import Bus, make_config
 from sitl.scenario import Scenario
 from sitl.simulator import Trace
@@ -63,10 +64,12 @@ from .processes import (
     read_report,
     trace_metrics,
 )
+from .supervise import RESTART_POLICIES, RestartPolicy
 
 log = logging.getLogger("swarm.run")
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+DEFAULT_SECURE_LISTEN = "tls/127.0.0.1:7447"
 _POLL_S = 0.1
 
 
@@ -119,8 +122,26 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=0.5,
         help="realtime: seconds from 'everyone is up' to t0",
     )
+    p.add_argument(
+        "--secure",
+        default=None,
+        metavar="DIR",
+        help="mutual TLS + access control with the certificates in DIR (`swarm certs DIR`): "
+        f"the launcher is the hub (a Zenoh router, default {DEFAULT_SECURE_LISTEN}), every "
+        "part a client with its own certificate",
+    )
+    p.add_argument(
+        "--restart",
+        choices=RESTART_POLICIES,
+        default="no",
+        help="on-failure: restart an agent that crashed (realtime; it rejoins with a clean "
+        "state); no (default): a crash stops the run",
+    )
     p.add_argument("--json", action="store_true", help="print metrics.json instead of the table")
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    from .vehicles import add_run_args
+
+    add_run_args(p)
     p.set_defaults(func=run)
 
 
@@ -171,6 +192,7 @@ class Part:
     stopped_by_us: bool = False
     cpu_s: float | None = None  # user + system CPU seconds, known once reaped
     log_file: IO[bytes] | None = field(default=None, repr=False)
+    restarts: int = 0
 
     @property
     def name(self) -> str:
@@ -228,6 +250,10 @@ class Launcher:
         self.stop = StopFlag()
         self.listen = ""
         self.recorder = False
+        self.secure = Path(args.secure) if getattr(args, "secure", None) else None
+        self.restart_policy = RestartPolicy(getattr(args, "restart", "no") or "no")
+        self.restart_policy.check_mode(self.mode)
+        self.t0_ns: int | None = None  # realtime: handed again to a restarted part
 
     # -- command lines -------------------------------------------------------------------------
 
@@ -258,6 +284,8 @@ class Launcher:
                 argv += ["--rt-priority", str(a.rt_priority)]
         if self.recorder:
             argv += ["--wait-for", "recorder"]
+        if self.secure is not None:
+            argv += ["--secure", str(self.secure)]
         return argv
 
     def _fault_args(self) -> list[str]:
@@ -270,7 +298,8 @@ class Launcher:
     def build_parts(self) -> None:
         proto, host, _port = split_endpoint(self.listen)
         loopback = host in ("127.0.0.1", "localhost", "::1")
-        child_listen = [] if loopback else [_endpoint(proto, host, 0)]
+        # Secure parts are clients of the hub and listen nowhere.
+        child_listen = [] if loopback or self.secure else [_endpoint(proto, host, 0)]
         py = [sys.executable, "-m", "tools.cli"]
         common = self._common_args(child_listen)
         plant_args = list(common)
@@ -285,6 +314,8 @@ class Launcher:
             rec += ["--out", str(self.out), "--connect", self.listen, "--ns", self.ns]
             for ep in child_listen:
                 rec += ["--listen", ep]
+            if self.secure is not None:
+                rec += ["--secure", str(self.secure)]
             self.parts.append(Part("recorder", 0, rec, self.logs / "recorder.log"))
         self.parts.append(Part("plant", 0, [*py, "plant", *plant_args], self.logs / "plant.log"))
         self.parts.append(Part("leader", 0, [*py, "leader", *common], self.logs / "leader.log"))
@@ -299,8 +330,10 @@ class Launcher:
         requested = self.args.listen or self.sc.bus.get("listen")
         if isinstance(requested, list):
             requested = requested[0] if requested else None
-        endpoint = requested or DEFAULT_LISTEN
+        endpoint = requested or (DEFAULT_SECURE_LISTEN if self.secure else DEFAULT_LISTEN)
         proto, host, port = split_endpoint(endpoint)
+        if self.secure is not None and proto != "tls":
+            raise ValueError(f"--secure needs a tls/HOST:PORT --listen endpoint, not {endpoint!r}")
         if requested is None and not port_is_free(host, port):
             port = free_port(host)
             fallback = _endpoint(proto, host, port)
@@ -309,32 +342,73 @@ class Launcher:
             )
             endpoint = fallback
         self.listen = endpoint
-        bus = Bus(make_config(listen=[endpoint]), ns=self.ns)
+        bus = Bus(self.hub_config(endpoint), ns=self.ns)
         try:
             bus.open()
         except Exception as exc:  # zenoh.ZError
             raise ValueError(f"cannot listen on {endpoint}: {exc}") from exc
         return bus
 
+    def hub_config(self, endpoint: str) -> Any:
+        """Insecure: a peer the parts mesh through. Secure: the hub, a router holding the ACL."""
+        if self.secure is None:
+            warning = warn_if_insecure([endpoint])
+            if warning:
+                print(f"swarm run: {warning}", file=sys.stderr)
+            return make_config(listen=[endpoint])
+        entries = secure_config_entries(
+            self.secure, HUB_ROLE, self.ns, HUB_ROLE, None, list(self.sc.agent_ids)
+        )
+        if self.mode == "lockstep":
+            _grant_leader_tick(entries["access_control"], self.ns, self.sc.agent_ids[0])
+        return make_config(mode="router", listen=[endpoint], extra=entries)
+
     def spawn(self) -> None:
+        for part in self.parts:
+            self._start(part)
+        self.write_processes()
+
+    def _start(self, part: Part) -> None:
         env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())})
         stdin = subprocess.PIPE if self.mode == "realtime" else subprocess.DEVNULL
-        for part in self.parts:
-            part.log_file = open(part.log_path, "wb")  # noqa: SIM115 - closed in reap()
-            part.proc = subprocess.Popen(
-                part.argv,
-                stdin=stdin if part.role != "recorder" else subprocess.DEVNULL,
-                stdout=part.log_file,
-                stderr=subprocess.STDOUT,
-                env=env,
-                start_new_session=True,
-            )
+        # A restarted part appends to its log, after the crashed run's last words.
+        part.log_file = open(part.log_path, "ab" if part.restarts else "wb")  # noqa: SIM115 - closed in reap()
+        part.proc = subprocess.Popen(
+            part.argv,
+            stdin=stdin if part.role != "recorder" else subprocess.DEVNULL,
+            stdout=part.log_file,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+        )
+
+    def restart(self, part: Part) -> None:
+        """Start a crashed part again (``--restart on-failure``); it joins at the current step."""
+        old_pid, code, how = part.pid, part.exit_code, part.describe_exit()
+        if part.log_file is not None:
+            part.log_file.write(f"\n--- swarm run: {how}: restarting\n".encode())
+            part.log_file.close()
+        part.restarts += 1
+        part.exit_code = None
+        part.stopped_by_us = False
+        self._start(part)
+        self.restart_policy.restarted(part.role, part.id, old_pid, part.pid, code)
+        print(
+            f"swarm run: {part.name} (pid {old_pid}) {how}; restarted as pid "
+            f"{part.pid} ({part.restarts}/{self.restart_policy.max_restarts})",
+            file=sys.stderr,
+        )
+        if self.t0_ns is not None:
+            self._hand_t0(part, self.t0_ns)
         self.write_processes()
 
     def write_processes(self) -> None:
         write_json(
             self.out / "processes.json",
-            [{"role": p.role, "id": p.id, "pid": p.pid} for p in self.parts],
+            [
+                {"role": p.role, "id": p.id, "pid": p.pid, "restarts": p.restarts}
+                for p in self.parts
+            ],
         )
 
     def poll(self) -> list[Part]:
@@ -447,6 +521,12 @@ class Launcher:
                 "swarm run: warning: no `swarm record` (tools/record.py): not recording",
                 file=sys.stderr,
             )
+        if self.recorder and self.secure is not None and not _accepts_flag("record", "--secure"):
+            self.recorder = False
+            print(
+                "swarm run: warning: `swarm record` has no --secure: not recording",
+                file=sys.stderr,
+            )
         with self.stop, self.open_bus() as bus:
             bus.subscribe(keys.all_agent_health(self.ns), self.on_health)
             watcher = bus.watch_liveliness()
@@ -475,6 +555,10 @@ class Launcher:
         while True:
             self.poll()
             failed = [p for p in self.parts if p.exit_code not in (None, 0) and not p.stopped_by_us]
+            if failed and up and not plant_done:
+                failed = self._restart_or_keep(failed)
+            failed = [p for p in failed if not self.tolerate(p)]
+            self._note_back(watcher)
             if failed:
                 if progress is not None:
                     progress.done()
@@ -507,8 +591,7 @@ class Launcher:
                     )
                     self.stop_all()
                     return 1
-            plant = self._part("plant")
-            if plant.exit_code == 0 and not plant_done:
+            if not plant_done and self.run_complete():
                 plant_done, plant_done_at = True, time.monotonic()
             if plant_done:
                 rest = self.running()
@@ -526,10 +609,45 @@ class Launcher:
             t, text = self.progress_text()
             progress(sc.duration, sc.duration, text)
             progress.done()
-        late = [p for p in self.parts if p.exit_code not in (0, None) and not p.stopped_by_us]
+        late = [
+            p
+            for p in self.parts
+            if p.exit_code not in (0, None) and not p.stopped_by_us and not self.tolerate(p)
+        ]
         if late:
             return self.fail(late)
         return 0
+
+    def _restart_or_keep(self, failed: list[Part]) -> list[Part]:
+        """Restart what the policy allows; returns the failures that stop the run."""
+        policy, keep = self.restart_policy, []
+        for part in failed:
+            if policy.should_restart(part.role, part.id, part.exit_code):
+                self.restart(part)
+            else:
+                keep.append(part)
+        return keep
+
+    def _note_back(self, watcher: Any) -> None:
+        pending = self.restart_policy.pending()
+        if not pending:
+            return
+        alive = watcher.alive()
+        for record in pending:
+            if (record.role, record.id) in alive:
+                self.restart_policy.back(record)
+                print(
+                    f"swarm run: {record.role} {record.id} back after {record.back_after_s:.2f} s",
+                    file=sys.stderr,
+                )
+
+    def run_complete(self) -> bool:
+        """The run's work is done (the plant finished): what still runs is then stopped."""
+        return self._part("plant").exit_code == 0
+
+    def tolerate(self, part: Part) -> bool:
+        """Whether a part that failed by itself leaves the others running (vehicle runs)."""
+        return False
 
     def _exited_ok(self, role_id: tuple[str, int]) -> bool:
         return any((p.role, p.id) == role_id and p.exit_code == 0 for p in self.parts)
@@ -539,13 +657,18 @@ class Launcher:
 
     def hand_over_t0(self) -> None:
         t0_ns = time.monotonic_ns() + round(self.args.start_delay * 1e9)
+        self.t0_ns = t0_ns
         for part in self.parts:
-            if part.proc is not None and part.proc.stdin is not None:
-                try:
-                    part.proc.stdin.write(f"{t0_ns}\n".encode())
-                    part.proc.stdin.close()
-                except OSError:  # it already died; poll() will say so
-                    pass
+            self._hand_t0(part, t0_ns)
+
+    @staticmethod
+    def _hand_t0(part: Part, t0_ns: int) -> None:
+        if part.proc is not None and part.proc.stdin is not None:
+            try:
+                part.proc.stdin.write(f"{t0_ns}\n".encode())
+                part.proc.stdin.close()
+            except OSError:  # it already died; poll() will say so
+                pass
 
     def fail(self, failed: list[Part]) -> int:
         # The cause first: a part that went away by itself, before those that noticed it.
@@ -598,9 +721,12 @@ class Launcher:
                     "pid": p.pid,
                     "exit_code": p.exit_code,
                     "cpu_s": p.cpu_s,
+                    "restarts": p.restarts,
                 }
                 for p in self.parts
             ],
+            "restarts": self.restart_policy.summary(),
+            "secure": self.secure is not None,
             "faults": {str(i): agents[i].get("faults", {}) for i in sc.agent_ids},
             "recorded": self.recorder,
             "listen": self.listen,
@@ -622,6 +748,44 @@ class Launcher:
         return 0
 
 
+def _grant_leader_tick(acl: dict[str, Any], ns: str, tick_id: int) -> None:
+    """Let the leader read its lockstep step tick (the plant's meas of the first agent).
+
+    ``bus.security.grants`` gives the leader no reads (in realtime it needs none).
+    """
+    tick = keys.plant_meas(ns, tick_id)
+    rules = [
+        {
+            "id": "leader-tick-sub",
+            "permission": "allow",
+            "flows": ["ingress"],
+            "messages": ["declare_subscriber"],
+            "key_exprs": [tick],
+        },
+        {
+            "id": "leader-tick-recv",
+            "permission": "allow",
+            "flows": ["egress"],
+            "messages": ["put"],
+            "key_exprs": [tick],
+        },
+    ]
+    acl["rules"].extend(rules)
+    policy = next(p for p in acl["policies"] if p["id"] == "leader-policy")
+    policy["rules"].extend(r["id"] for r in rules)
+
+
+def _accepts_flag(command: str, flag: str) -> bool:
+    """Whether ``swarm COMMAND`` takes ``flag`` (a part built by someone else may lag behind)."""
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers()
+    try:
+        importlib.import_module(f"tools.{command}").add_parser(sub)
+    except Exception:  # a broken subcommand cannot take the flag
+        return False
+    return any(flag in action.option_strings for p in sub.choices.values() for action in p._actions)
+
+
 def _signal_group(pid: int, sig: int) -> None:
     if pid <= 0:
         return
@@ -634,4 +798,8 @@ def _signal_group(pid: int, sig: int) -> None:
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
     sc = load_scenario(args)
+    from .vehicles import VehicleLauncher, uses_vehicles
+
+    if uses_vehicles(sc, args):
+        return VehicleLauncher(sc, args).run()
     return Launcher(sc, args).run()
