@@ -331,6 +331,19 @@ class Bus:
         self._declared.append(subscription)
         return subscription
 
+    def subscribe_ring(self, key: str, capacity: int) -> zenoh.Subscriber:
+        """Samples on ``key`` into a Zenoh ring channel, read with ``try_recv()`` (None if empty).
+
+        Zenoh fills the ring in Rust without taking the GIL (a Python callback
+        takes it for every sample); when full, the oldest sample is dropped.
+        For realtime loops that drain their inputs once per step.
+        """
+        if capacity < 1:
+            raise ValueError(f"ring capacity must be >= 1, got {capacity}")
+        subscriber = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+        self._declared.append(subscriber)
+        return subscriber
+
     def _subscribe_payload(self, key: str, on_payload: Callable[[bytes], object]) -> Subscription:
         # Exact-key fast path: the id is known, so skip building the key string.
         subscription = Subscription(key)
