@@ -1,0 +1,1218 @@
+"""Flying vehicles: the agent over MAVLink, the built-in vehicle SITLs, ``swarm run`` with vehicles.
+
+* ``VehicleAgentProcess`` (``swarm agent SCENARIO --id I --mavlink CONN``): one agent whose
+  plant is its own multirotor. Before it joins the swarm it connects (``VehicleLink``),
+  waits for the EKF origin, optionally arms and takes off (``--arm --takeoff H``; a vehicle
+  already flying is taken over as it is) and enters OFFBOARD/GUIDED holding position. Only
+  then does it declare its liveliness, so ``swarm run`` starts the swarm clock once every
+  vehicle is in the air. Every step (realtime, ``sim.dt``): the vehicle's freshest
+  position/velocity in the swarm frame -> ``AgentNode.set_measurement`` (formation offset
+  removed) -> ``sense`` (state published) -> ``step_law`` -> ``send_consensus(u)``, or
+  ``hold`` when the law holds (leader or every neighbour lost), when the mission is lost
+  (no leader reference for ``staleness.leader_timeout``, checked by every agent, not only
+  those with b_i > 0: nobody flies a formation around a leader that is gone) or when the
+  vehicle's own state is stale. After ``sim.duration`` it flies the direct baseline
+  (``vehicles.direct_baseline``: leader + offset streamed as the setpoint, the same
+  vehicle measured the same way), lands (unless ``--no-land``) and exits. SIGTERM stops
+  streaming: the autopilot's offboard-loss failsafe then acts (docs/field-guide.md).
+  It records what the vehicle reported at every step to ``DIR/vehicle-<i>.npz`` and
+  publishes it as ``ns/plant/<i>/meas`` (and u as ``ns/plant/<i>/cmd``) for the recorder.
+* ``VehicleLauncher`` (``swarm run SCENARIO`` for a scenario with ``[vehicles]``, or with
+  ``--vehicles CONN,...``): starts one vehicle SITL per agent (``swarm vehicle``) unless
+  ``--vehicles`` names existing ones, then the recorder, the leader and the agents; no
+  plant. A failing part does not stop the others (they are in the air): it is named, the
+  flight goes on, metrics.json is written and the exit status is 1. metrics.json:
+  ``rms_tracking`` = each agent's RMS 3-D formation error (m) from the vehicle's reported
+  positions in ``sim.rms_window``; ``rms_direct`` = the same over the direct-baseline window.
+
+Scenario tables (validated here; every error names the key):
+
+``[vehicles]``: ``reference`` = [lat, lon, alt AMSL] of the swarm frame (required),
+``autopilot`` ("px4" | "ardupilot", kind of the built-in SITLs), ``takeoff`` (m above home),
+``rate_hz`` (setpoint stream), ``direct_baseline`` (bool), ``direct_settle`` (s),
+``land`` (bool), ``wind`` ([N, E, D] m/s), ``gust_std`` (m/s), ``physics_hz``,
+``connect_timeout`` (s), ``land_timeout`` (s), the link limits ``max_speed_xy``,
+``max_speed_up``, ``max_speed_down``, ``max_accel``, ``fence_min``/``fence_max`` ([E, N, U] m).
+
+Per agent ``vehicle = {...}``: ``autopilot``, ``home`` ([lat, lon, alt]), ``seed``, ``wind``,
+``gust_std``, ``conn`` (its connection string when no ``--vehicles`` is given), ``origin_enu``
+(configured EKF origin in the swarm frame, no GPS). Per agent ``offset`` = [E, N, U] m.
+
+``[formation]``: ``max_rms`` (m) and ``max_ratio_direct``: acceptance limits reported as
+``formation_ok`` in metrics.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bus import keys
+from bus.codec import encode_cmd, encode_meas
+from bus.faults import FaultPlan
+from bus.frames import SwarmFrame
+from bus.mavlink_adapter import LinkLimits, VehicleLink, VehicleLinkError
+from bus.messages import SeqCounter
+from bus.neighbours import LeaderTable
+from bus.transport import Bus
+from sitl.metrics import DIVERGENCE_BOUND, compute_metrics, window_mask
+from sitl.scenario import Scenario, ScenarioError
+
+from .processes import (
+    EXIT_OK,
+    EXIT_STOPPED,
+    PARENT_ENV,
+    AgentProcess,
+    ProcessOptions,
+    die_with_parent,
+)
+
+log = logging.getLogger("swarm.vehicles")
+
+AUTOPILOTS = ("px4", "ardupilot")
+EXIT_VEHICLE = 5  # the vehicle could not be connected, armed, taken off or landed
+RECORD_NAME = "vehicle-{id}.npz"
+VEHICLE_KEYS = {
+    "reference",
+    "autopilot",
+    "takeoff",
+    "rate_hz",
+    "direct_baseline",
+    "direct_settle",
+    "land",
+    "wind",
+    "gust_std",
+    "physics_hz",
+    "connect_timeout",
+    "land_timeout",
+    "max_speed_xy",
+    "max_speed_up",
+    "max_speed_down",
+    "max_accel",
+    "fence_min",
+    "fence_max",
+}
+AGENT_VEHICLE_KEYS = {"autopilot", "home", "seed", "wind", "gust_std", "conn", "origin_enu"}
+FORMATION_KEYS = {"max_rms", "max_ratio_direct"}
+
+# What a vehicle did at a step (the ``mode`` column of vehicle-<i>.npz).
+FLYING, LAW_HOLD, MISSION_HOLD, STALE_HOLD, DIRECT = 0, 1, 2, 3, 4
+NO_DATA = -1
+MODE_NAMES = {
+    FLYING: "consensus",
+    LAW_HOLD: "law hold",
+    MISSION_HOLD: "mission hold",
+    STALE_HOLD: "vehicle state stale",
+    DIRECT: "direct baseline",
+    NO_DATA: "no data",
+}
+
+
+# -- the scenario's vehicle tables ------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """One agent's vehicle: the kind of its built-in SITL, where it stands, its connection."""
+
+    agent_id: int
+    autopilot: str
+    home: tuple[float, float, float] | None
+    seed: int
+    wind: tuple[float, float, float]
+    gust_std: float
+    conn: str | None = None
+    origin_enu: tuple[float, float, float] | None = None
+
+
+@dataclass(frozen=True)
+class VehiclePlan:
+    """The ``[vehicles]`` and ``[formation]`` tables and every agent's ``vehicle``, validated."""
+
+    reference: tuple[float, float, float]
+    takeoff_m: float
+    rate_hz: float
+    direct_baseline: bool
+    direct_settle_s: float
+    land: bool
+    physics_hz: float
+    connect_timeout_s: float
+    land_timeout_s: float
+    limits: LinkLimits
+    vehicles: dict[int, VehicleSpec]
+    offsets: dict[int, tuple[float, float, float]]
+    max_rms: float | None = None
+    max_ratio_direct: float | None = None
+    raw_limits: dict[str, Any] = field(default_factory=dict)
+
+    def frame(self) -> SwarmFrame:
+        return SwarmFrame(*self.reference)
+
+
+def _where_num(where: str, v: Any, positive: bool = False, minimum: float | None = None) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise ScenarioError(f"{where} must be a finite number, got {v!r}")
+    if positive and not v > 0:
+        raise ScenarioError(f"{where} must be > 0, got {v!r}")
+    if minimum is not None and v < minimum:
+        raise ScenarioError(f"{where} must be >= {minimum:g}, got {v!r}")
+    return float(v)
+
+
+def _triple(where: str, v: Any) -> tuple[float, float, float]:
+    if not isinstance(v, list) or len(v) != 3:
+        raise ScenarioError(f"{where} must be a list of 3 numbers, got {v!r}")
+    a, b, c = (_where_num(f"{where}[{k}]", x) for k, x in enumerate(v))
+    return a, b, c
+
+
+def _bool(where: str, v: Any) -> bool:
+    if not isinstance(v, bool):
+        raise ScenarioError(f"{where} must be true or false, got {v!r}")
+    return v
+
+
+def _table(where: str, v: Any) -> dict[str, Any]:
+    if not isinstance(v, dict):
+        raise ScenarioError(f"{where} must be a table, got {v!r}")
+    return v
+
+
+def _unknown(where: str, table: Mapping[str, Any], known: set[str]) -> None:
+    bad = sorted(set(table) - known)
+    if bad:
+        raise ScenarioError(f"{where}: unknown key(s) {bad}; known: {sorted(known)}")
+
+
+def has_vehicles(sc: Scenario) -> bool:
+    """Whether the scenario flies vehicles (it has a ``[vehicles]`` table)."""
+    return "vehicles" in sc.raw
+
+
+def vehicle_plan(sc: Scenario) -> VehiclePlan:
+    """Validate the vehicle tables of a scenario; raises ``ScenarioError`` naming the key."""
+    if (sc.n, sc.m) != (2, 3):
+        raise ScenarioError(
+            f"vehicles: the MAVLink agent flies m = 3 axes of order n = 2 (x = [position, "
+            f"velocity] per axis, u = acceleration); this scenario has n = {sc.n}, m = {sc.m}"
+        )
+    vt = _table("[vehicles]", sc.raw.get("vehicles", {}))
+    _unknown("vehicles", vt, VEHICLE_KEYS)
+    if "reference" not in vt:
+        raise ScenarioError(
+            "vehicles.reference = [lat, lon, alt] is required: the origin of the swarm frame"
+        )
+    reference = _triple("vehicles.reference", vt["reference"])
+    try:
+        SwarmFrame(*reference)
+    except ValueError as exc:
+        raise ScenarioError(f"vehicles.reference: {exc}") from exc
+    default_ap = vt.get("autopilot", "px4")
+    if default_ap not in AUTOPILOTS:
+        raise ScenarioError(f"vehicles.autopilot must be one of {AUTOPILOTS}, got {default_ap!r}")
+    wind = _triple("vehicles.wind", vt.get("wind", [0.0, 0.0, 0.0]))
+    gust = _where_num("vehicles.gust_std", vt.get("gust_std", 0.0), minimum=0.0)
+    rate_hz = _where_num("vehicles.rate_hz", vt.get("rate_hz", 1.0 / sc.dt), positive=True)
+    if rate_hz < 2.5:
+        raise ScenarioError("vehicles.rate_hz must be >= 2.5 (PX4 leaves OFFBOARD below 2 Hz)")
+    limit_keys = ("max_speed_xy", "max_speed_up", "max_speed_down", "max_accel")
+    limits_kw: dict[str, Any] = {
+        k: _where_num(f"vehicles.{k}", vt[k], positive=True) for k in limit_keys if k in vt
+    }
+    if ("fence_min" in vt) != ("fence_max" in vt):
+        raise ScenarioError("vehicles: give both fence_min and fence_max, or neither")
+    if "fence_min" in vt:
+        limits_kw["fence_min_enu"] = _triple("vehicles.fence_min", vt["fence_min"])
+        limits_kw["fence_max_enu"] = _triple("vehicles.fence_max", vt["fence_max"])
+    try:
+        limits = LinkLimits(**limits_kw)
+    except ValueError as exc:
+        raise ScenarioError(f"vehicles: {exc}") from exc
+
+    specs: dict[int, VehicleSpec] = {}
+    offsets: dict[int, tuple[float, float, float]] = {}
+    for a in sc.agents:
+        where = f"agent {a.id}"
+        offsets[a.id] = _triple(f"{where}: offset", a.extra.get("offset", [0.0, 0.0, 0.0]))
+        t = _table(f"{where}: vehicle", a.extra.get("vehicle", {}))
+        _unknown(f"{where}: vehicle", t, AGENT_VEHICLE_KEYS)
+        ap = t.get("autopilot", default_ap)
+        if ap not in AUTOPILOTS:
+            raise ScenarioError(
+                f"{where}: vehicle.autopilot must be one of {AUTOPILOTS}, got {ap!r}"
+            )
+        seed = t.get("seed", a.id)
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ScenarioError(f"{where}: vehicle.seed must be an int >= 0, got {seed!r}")
+        conn = t.get("conn")
+        if conn is not None and (not isinstance(conn, str) or not conn):
+            raise ScenarioError(f"{where}: vehicle.conn must be a connection string, got {conn!r}")
+        home = _triple(f"{where}: vehicle.home", t["home"]) if "home" in t else None
+        if home is not None and not (abs(home[0]) <= 89.0 and abs(home[1]) <= 180.0):
+            raise ScenarioError(f"{where}: vehicle.home must be [lat, lon, alt], got {home!r}")
+        origin = t.get("origin_enu")
+        specs[a.id] = VehicleSpec(
+            agent_id=a.id,
+            autopilot=ap,
+            home=home,
+            seed=seed,
+            wind=_triple(f"{where}: vehicle.wind", t["wind"]) if "wind" in t else wind,
+            gust_std=_where_num(f"{where}: vehicle.gust_std", t.get("gust_std", gust), minimum=0),
+            conn=conn,
+            origin_enu=None if origin is None else _triple(f"{where}: vehicle.origin_enu", origin),
+        )
+
+    ft = _table("[formation]", sc.raw.get("formation", {}))
+    _unknown("formation", ft, FORMATION_KEYS)
+    max_rms = ft.get("max_rms")
+    ratio = ft.get("max_ratio_direct")
+    return VehiclePlan(
+        reference=reference,
+        takeoff_m=_where_num("vehicles.takeoff", vt.get("takeoff", 5.0), positive=True),
+        rate_hz=rate_hz,
+        direct_baseline=_bool("vehicles.direct_baseline", vt.get("direct_baseline", True)),
+        direct_settle_s=_where_num(
+            "vehicles.direct_settle", vt.get("direct_settle", 3.0), minimum=0
+        ),
+        land=_bool("vehicles.land", vt.get("land", True)),
+        physics_hz=_where_num("vehicles.physics_hz", vt.get("physics_hz", 200.0), positive=True),
+        connect_timeout_s=_where_num(
+            "vehicles.connect_timeout", vt.get("connect_timeout", 30.0), positive=True
+        ),
+        land_timeout_s=_where_num(
+            "vehicles.land_timeout", vt.get("land_timeout", 60.0), positive=True
+        ),
+        limits=limits,
+        vehicles=specs,
+        offsets=offsets,
+        max_rms=None if max_rms is None else _where_num("formation.max_rms", max_rms, True),
+        max_ratio_direct=None
+        if ratio is None
+        else _where_num("formation.max_ratio_direct", ratio, positive=True),
+        raw_limits=limits_kw,
+    )
+
+
+def direct_steps(sc: Scenario, plan: VehiclePlan) -> int:
+    """Steps of the direct baseline: the settle time plus a window as long as the RMS window."""
+    if not plan.direct_baseline:
+        return 0
+    w0, w1 = sc.rms_window
+    return int(round((plan.direct_settle_s + (w1 - w0)) / sc.dt))
+
+
+def direct_window(sc: Scenario, plan: VehiclePlan) -> tuple[float, float]:
+    t0 = sc.duration + plan.direct_settle_s
+    return t0, t0 + (sc.rms_window[1] - sc.rms_window[0])
+
+
+# -- the agent on a vehicle -------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Flight:
+    """How one agent flies its vehicle: where it is, and whether it arms, takes off and lands."""
+
+    conn: str
+    arm: bool = False
+    takeoff_m: float | None = None  # None: the scenario's vehicles.takeoff
+    land: bool = True
+
+
+class FlightRecord:
+    """What the vehicle reported at every step, preallocated (one row per step)."""
+
+    def __init__(self, rows: int) -> None:
+        self.t = np.full(rows, np.nan)
+        self.stamp = np.full(rows, np.nan)  # swarm time of the vehicle's sample
+        self.pos = np.full((rows, 3), np.nan)  # swarm ENU, m
+        self.vel = np.full((rows, 3), np.nan)
+        self.u = np.full((rows, 3), np.nan)  # commanded acceleration (consensus or baseline)
+        self.mode = np.full(rows, NO_DATA, dtype=np.int8)
+        self.ref_stamp = np.full(rows, np.nan)  # stamp of the freshest leader reference
+
+    def save(self, path: Path, **meta: Any) -> None:
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(
+            tmp,
+            t=self.t,
+            stamp=self.stamp,
+            pos=self.pos,
+            vel=self.vel,
+            u=self.u,
+            mode=self.mode,
+            ref_stamp=self.ref_stamp,
+            meta=json.dumps(meta),
+        )
+        tmp.replace(path)
+
+
+class VehicleAgentProcess(AgentProcess):
+    """One agent flying its own vehicle over MAVLink (see the module docstring)."""
+
+    def __init__(
+        self,
+        sc: Scenario,
+        agent_id: int,
+        opts: ProcessOptions,
+        flight: Flight,
+        faults: FaultPlan | None = None,
+    ) -> None:
+        if opts.mode != "realtime":
+            raise ValueError("vehicles fly in realtime: pass --mode realtime (swarm run does)")
+        super().__init__(sc, agent_id, opts, faults)
+        self.plan = vehicle_plan(sc)
+        self.flight = flight
+        self.spec = self.plan.vehicles[agent_id]
+        self.offset = list(self.plan.offsets[agent_id])
+        self.reference = sc.leader()
+        self.mission = LeaderTable(sc.n, sc.m)  # every agent watches the leader's liveness
+        self.direct_steps = direct_steps(sc, self.plan)
+        self.record = FlightRecord(self.steps + self.direct_steps)
+        self.link: VehicleLink | None = None
+        self.autopilot: str | None = None
+        self.pub_meas: Any = None
+        self.meas_seq = SeqCounter()
+        self.cmd_seq = SeqCounter()
+        self.t0_ns: int | None = None
+        self.clock: Callable[[], int] = time.monotonic_ns
+        self.events: list[dict[str, Any]] = []
+        self.landed: bool | None = None
+        self._mode = NO_DATA
+        self.counters.update(
+            {
+                "consensus_steps": 0,
+                "consensus_refused": 0,
+                "law_hold_steps": 0,
+                "mission_hold_steps": 0,
+                "stale_hold_steps": 0,
+                "direct_steps": 0,
+            }
+        )
+
+    # -- bus ---------------------------------------------------------------------------------
+
+    def peers(self) -> list[tuple[str, int | None]]:
+        return [*(("agent", j) for j in self.neighbours), ("leader", 0)]
+
+    def subscribe(self, bus: Bus) -> None:
+        put, ns, i = self.inbox.put, self.ns, self.id
+        for j in self.neighbours:
+            bus.subscribe(keys.agent_state(ns, j), lambda _k, p, j=j: put("state", j, p))
+        bus.subscribe(keys.leader_ref(ns), lambda _k, p: put("ref", 0, p))
+        self.pub_state = bus.publisher(keys.agent_state(ns, i))
+        self.pub_health = bus.publisher(keys.agent_health(ns, i))
+        # The vehicle is this agent's plant: what it reports is the recording's ground truth.
+        self.pub_meas = bus.publisher(keys.plant_meas(ns, i))
+        self.pub_cmd = bus.publisher(keys.plant_cmd(ns, i))
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def main(self) -> int:
+        die_with_parent()
+        if self.opts.rt_priority:
+            # Before the link's threads start, so they inherit it: a starved receive thread
+            # is a stale vehicle state.
+            self._go_realtime(self.opts.rt_priority)
+        with self.stop:
+            code = self._prepare()
+            if code == EXIT_OK:
+                code = super().main()
+            else:
+                self._write_report(code)
+                log.error("%s: exit %d: %s", self.name, code, self.exit_reason)
+            if self.link is not None:
+                code = self._land_and_close(code)
+        return code
+
+    def _event(self, what: str, **info: Any) -> None:
+        self.events.append({"event": what, "wall": time.time(), **info})
+        log.info("agent %d: %s %s", self.id, what, info or "")
+
+    def _fail(self, reason: str, code: int = EXIT_VEHICLE) -> int:
+        self.exit_reason = reason
+        return code
+
+    def _prepare(self) -> int:
+        """Connect, wait for the origin, arm and take off if asked, then OFFBOARD/GUIDED hold."""
+        plan, flight = self.plan, self.flight
+        try:
+            self.link = VehicleLink(
+                flight.conn,
+                plan.frame(),
+                rate_hz=plan.rate_hz,
+                limits=plan.limits,
+                origin_enu=self.spec.origin_enu,
+                name=f"agent{self.id}",
+            )
+        except VehicleLinkError as exc:
+            return self._fail(str(exc))
+        link = self.link
+        timeout = plan.connect_timeout_s
+        try:
+            self.autopilot = link.wait_connected(timeout)
+            ground = link.wait_ready(timeout)
+            status = link.status()
+            flying = status.armed and (status.relative_alt_m or 0.0) > 0.5
+            self._event("connected", autopilot=self.autopilot, conn=flight.conn, flying=flying)
+            if self.stop.is_set():
+                return self._fail("stopped before take-off", EXIT_STOPPED)
+            if not flying:
+                if not flight.arm:
+                    return self._fail(
+                        f"vehicle on {flight.conn} is not flying (armed {status.armed}, "
+                        f"{status.relative_alt_m} m above home): pass --arm (and --takeoff H) "
+                        "to arm and take off, or take off by hand first"
+                    )
+                height = flight.takeoff_m if flight.takeoff_m is not None else plan.takeoff_m
+                z0 = float(ground.pos_enu[2])
+                link.arm()
+                link.takeoff(height)
+                self._event("take-off", height=height)
+                link.wait_until(
+                    lambda s: (
+                        self.stop.is_set()
+                        or (s.pos_enu[2] - z0 > height - 0.2 and abs(s.vel_enu[2]) < 0.3)
+                    ),
+                    timeout + 3.0 * height,
+                    f"take-off to {height:g} m",
+                )
+                if self.stop.is_set():
+                    return self._fail("stopped during take-off", EXIT_STOPPED)
+            link.start_offboard()
+            self._event("offboard", mode=link.status().mode)
+        except VehicleLinkError as exc:
+            return self._fail(f"vehicle on {flight.conn}: {exc}")
+        return EXIT_OK
+
+    def _land_and_close(self, code: int) -> int:
+        link = self.link
+        assert link is not None
+        try:
+            if code == EXIT_STOPPED or not self.flight.land or self.autopilot is None:
+                # Stop streaming: the autopilot's offboard-loss failsafe takes over.
+                return code
+            if not link.status().armed:
+                self.landed = True
+                return code
+            link.land()
+            self._event("land")
+            deadline = time.monotonic() + self.plan.land_timeout_s
+            while link.status().armed and time.monotonic() < deadline:
+                if self.stop.is_set():
+                    return EXIT_STOPPED
+                time.sleep(0.05)
+            self.landed = not link.status().armed
+            if not self.landed:
+                self.exit_reason = (
+                    f"not landed (disarmed) {self.plan.land_timeout_s:g} s after LAND"
+                )
+                code = EXIT_VEHICLE if code == EXIT_OK else code
+            else:
+                self._event("landed")
+        except VehicleLinkError as exc:
+            self.exit_reason = f"landing: {exc}"
+            code = EXIT_VEHICLE if code == EXIT_OK else code
+        finally:
+            link.close()
+            self._write_report(code)
+        return code
+
+    # -- the flight --------------------------------------------------------------------------
+
+    def swarm_now(self) -> float:
+        assert self.t0_ns is not None
+        return (self.clock() - self.t0_ns) * 1e-9
+
+    def run_realtime(self, bus: Bus, t0_ns: int, clock: Callable[[], int]) -> int:
+        self.t0_ns, self.clock = t0_ns, clock
+        phase_ns = round(self.opts.phase_s * 1e9)
+        loop, k0, start_ns = self.start_realtime(t0_ns, phase_ns, clock)
+        self._event("formation", t0_ns=t0_ns, k0=k0)
+
+        def formation_step(k_loop: int, _deadline: float) -> bool:
+            k = k0 + k_loop
+            if k >= self.steps:
+                return False
+            self._formation_step(k)
+            self._maybe_health(k)
+            return k < self.steps - 1
+
+        loop.run(formation_step, stop=self.stop.event, start_ns=start_ns)
+        if self.stop.is_set():
+            return self._stopped_or(EXIT_STOPPED, f"stopped at step {self.step}")
+        if self.direct_steps:
+            self._event("direct baseline")
+            kd0 = max(self.step + 1, self.steps)
+            period = loop.period_ns
+
+            def direct_step(k_loop: int, _deadline: float) -> bool:
+                k = kd0 + k_loop
+                if k >= self.steps + self.direct_steps:
+                    return False
+                self._direct_step(k)
+                self._maybe_health(k)
+                return True
+
+            loop.run(direct_step, stop=self.stop.event, start_ns=start_ns + kd0 * period)
+            if self.stop.is_set():
+                return self._stopped_or(EXIT_STOPPED, f"stopped at step {self.step}")
+        self.exit_reason = "done"
+        return EXIT_OK
+
+    def _drain(self, t: float) -> None:
+        node = self.node
+        for kind, sender, payload in self.inbox.take():
+            if kind == "state":
+                node.receive_state(sender, payload, t)
+            else:
+                self.mission.offer(payload, t)
+                if self.hears_leader:
+                    node.receive_ref(payload, t)
+        node.deliver(t)
+
+    def _sample(self, k: int, t: float) -> Any:
+        """The vehicle's freshest state, recorded and published; None if it is stale."""
+        assert self.link is not None
+        s = self.link.state()
+        rec = self.record
+        rec.t[k] = t
+        if s is None:
+            return None
+        stamp = self.swarm_now() - s.age
+        rec.stamp[k] = stamp
+        rec.pos[k] = s.pos_enu
+        rec.vel[k] = s.vel_enu
+        x = s.axis_major()
+        self.pub_meas.put(encode_meas(self.id, self.meas_seq.next(), stamp, k, x))
+        if s.age > self.node.policy.measurement_hold:
+            return None
+        return s
+
+    def _set_mode(self, k: int, t: float, mode: int, reason: str = "") -> None:
+        self.record.mode[k] = mode
+        if mode != self._mode:
+            self._event(MODE_NAMES[mode], t=t, step=k, reason=reason)
+            self._mode = mode
+
+    def _formation_step(self, k: int) -> None:
+        link, node, c = self.link, self.node, self.counters
+        assert link is not None
+        t = k * self.dt
+        self._drain(t)
+        mslot = self.mission.slot
+        self.record.ref_stamp[k] = mslot.stamp if mslot.valid else np.nan
+        s = self._sample(k, t)
+        self.step = k
+        if s is None:
+            c["stale_hold_steps"] += 1
+            if node.meas_step >= 0:
+                node.controller.hold(t)  # resume from a clean law, as after any hold
+            link.hold("vehicle state stale")
+            self._set_mode(k, t, STALE_HOLD, "vehicle state stale")
+            return
+        # The vehicle's sample time in swarm time: the law knows how old its own state is.
+        node.set_measurement(s.axis_major(), t - s.age, k)
+        self.pub_state.put(node.sense(t, k))
+        mission_ok = mslot.valid and t - mslot.stamp <= node.policy.leader_timeout
+        if not mission_ok:
+            u = node.controller.hold(t)  # the law's integrators stop with the vehicle
+            c["mission_hold_steps"] += 1
+            link.hold("no leader reference (mission lost)")
+            self._set_mode(k, t, MISSION_HOLD, "no leader reference")
+        else:
+            holds = node.hold_steps
+            faults = node.controller.numeric_faults
+            u = node.step_law(t)
+            if node.hold_steps != holds or node.controller.numeric_faults != faults:
+                c["law_hold_steps"] += 1
+                link.hold("consensus inputs stale")
+                self._set_mode(k, t, LAW_HOLD, "consensus inputs stale")
+            elif link.send_consensus(u):
+                c["consensus_steps"] += 1
+                self._set_mode(k, t, FLYING)
+            else:
+                c["consensus_refused"] += 1  # the link holds and counts why
+                self._set_mode(k, t, LAW_HOLD, "consensus output refused")
+        self.record.u[k] = u
+        self.pub_cmd.put(encode_cmd(self.id, self.cmd_seq.next(), t, k, list(u)))
+
+    def _direct_step(self, k: int) -> None:
+        link = self.link
+        assert link is not None
+        t = k * self.dt
+        self._drain(t)
+        self._sample(k, t)
+        self.step = k
+        ref = [0.0] * 9
+        self.reference.derivatives(t, ref)
+        off = self.offset
+        pos = [ref[3 * a] + off[a] for a in range(3)]
+        vel = [ref[3 * a + 1] for a in range(3)]
+        acc = [ref[3 * a + 2] for a in range(3)]
+        link.send_setpoint(pos, vel, acc)
+        self.counters["direct_steps"] += 1
+        self.record.u[k] = acc
+        self._set_mode(k, t, DIRECT)
+
+    # -- reports -----------------------------------------------------------------------------
+
+    def health_counters(self) -> dict[str, int | float]:
+        counters = super().health_counters()
+        if self.link is not None:
+            status = self.link.status()
+            counters["armed"] = int(status.armed)
+            counters["link_holds"] = int(status.counters.get("holds", 0))
+            counters["setpoints_sent"] = int(status.counters.get("setpoints_sent", 0))
+            counters["clamped_accel"] = int(status.counters.get("clamped_accel", 0))
+        counters["vehicle_mode_code"] = int(self._mode)
+        return counters
+
+    def finish(self, bus: Bus, code: int) -> None:
+        super().finish(bus, code)
+        if self.opts.out is None:
+            return
+        from .common import out_dir
+
+        self.record.save(
+            out_dir(self.opts.out) / RECORD_NAME.format(id=self.id),
+            agent=self.id,
+            conn=self.flight.conn,
+            autopilot=self.autopilot,
+            dt=self.dt,
+            steps=self.steps,
+            direct_steps=self.direct_steps,
+            offset=self.offset,
+        )
+
+    def report(self) -> dict[str, Any]:
+        out = super().report()
+        out["vehicle"] = {
+            "conn": self.flight.conn,
+            "autopilot": self.autopilot,
+            "landed": self.landed,
+            "events": self.events,
+            "link": dict(self.link.counters) if self.link is not None else {},
+        }
+        return out
+
+
+def run_vehicle_agent(sc: Scenario, agent_id: int, opts: ProcessOptions, args: Any) -> int:
+    """``swarm agent SCENARIO --id I --mavlink CONN``."""
+    from .common import fault_plan
+
+    flight = Flight(
+        conn=args.mavlink,
+        arm=bool(getattr(args, "arm", False)),
+        takeoff_m=getattr(args, "takeoff", None),
+        land=not getattr(args, "no_land", False),
+    )
+    return VehicleAgentProcess(sc, agent_id, opts, flight, fault_plan(sc, args)).main()
+
+
+def add_agent_args(p: argparse.ArgumentParser) -> None:
+    """The vehicle flags of ``swarm agent``."""
+    g = p.add_argument_group("vehicle (fly a PX4/ArduPilot multirotor over MAVLink)")
+    g.add_argument(
+        "--mavlink",
+        default=None,
+        metavar="CONN",
+        help="fly this vehicle: udp:127.0.0.1:14540, tcp:127.0.0.1:5760, /dev/ttyAMA0:921600 "
+        "(needs the scenario's [vehicles] table and --mode realtime)",
+    )
+    _add_flight_args(g)
+
+
+def _add_flight_args(g: Any) -> None:
+    g.add_argument("--arm", action="store_true", help="arm and take off if on the ground")
+    g.add_argument(
+        "--takeoff",
+        type=float,
+        default=None,
+        metavar="H",
+        help="take-off height, m above home (default: the scenario's vehicles.takeoff)",
+    )
+    g.add_argument("--no-land", action="store_true", help="do not land at the end (keep holding)")
+
+
+# -- vehicle SITL processes -------------------------------------------------------------------
+
+
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def home_of(plan: VehiclePlan, spec: VehicleSpec, index: int) -> tuple[float, float, float]:
+    """The vehicle's home: its own, else 3 m east of the previous one from the reference."""
+    if spec.home is not None:
+        return spec.home
+    g = plan.frame().to_geodetic(np.array([3.0 * index, 0.0, 0.0]))
+    return g.lat_deg, g.lon_deg, plan.reference[2]
+
+
+def vehicle_argv(sc: Scenario, plan: VehiclePlan, agent_id: int, index: int) -> list[str]:
+    """``sitl.vehicle`` flags of one agent's built-in SITL (instance = its index)."""
+    spec = plan.vehicles[agent_id]
+    home = home_of(plan, spec, index)
+    return [
+        "--autopilot",
+        spec.autopilot,
+        "--instance",
+        str(index),
+        "--home",
+        ",".join(f"{v:.9g}" for v in home),
+        "--seed",
+        str(spec.seed),
+        "--wind",
+        ",".join(f"{v:g}" for v in spec.wind),
+        "--gust-std",
+        f"{spec.gust_std:g}",
+        "--physics-hz",
+        f"{plan.physics_hz:g}",
+    ]
+
+
+@dataclass
+class VehicleProc:
+    """A built-in vehicle SITL process started by ``swarm run``."""
+
+    agent_id: int
+    autopilot: str
+    proc: subprocess.Popen
+    log_path: Path
+    conn: str = ""
+    exit_code: int | None = None
+
+
+def start_vehicles(
+    sc: Scenario,
+    plan: VehiclePlan,
+    overrides: Sequence[str],
+    logs: Path,
+    rt_priority: int | None = None,
+    timeout: float = 20.0,
+) -> list[VehicleProc]:
+    """One ``swarm vehicle`` per agent on free loopback ports; returns once each is listening."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())})
+    procs: list[VehicleProc] = []
+    try:
+        for aid in sc.agent_ids:
+            spec = plan.vehicles[aid]
+            argv = [sys.executable, "-m", "tools.cli", "vehicle", sc.path, "--id", str(aid)]
+            for expr in overrides:
+                argv += ["--set", expr]
+            if rt_priority:
+                argv += ["--rt-priority", str(rt_priority)]
+            if spec.autopilot == "px4":
+                argv += ["--api-port", str(free_udp_port()), "--sim-port", "0"]
+            else:
+                argv += ["--tcp-port", "0"]
+            log_path = logs / f"vehicle-{aid}.log"
+            with open(log_path, "wb") as log_file:
+                proc = subprocess.Popen(
+                    argv,
+                    stdin=subprocess.DEVNULL,
+                    stdout=subprocess.PIPE,
+                    stderr=log_file,
+                    env=env,
+                    start_new_session=True,
+                )
+            procs.append(VehicleProc(aid, spec.autopilot, proc, log_path))
+        deadline = time.monotonic() + timeout
+        for vp in procs:
+            vp.conn = _read_listening(vp, deadline)
+    except BaseException:
+        stop_vehicles(procs)
+        raise
+    return procs
+
+
+def _read_listening(vp: VehicleProc, deadline: float) -> str:
+    assert vp.proc.stdout is not None
+    fd = vp.proc.stdout.fileno()
+    buf = b""
+    while b"\n" not in buf:
+        left = deadline - time.monotonic()
+        if left <= 0 or vp.proc.poll() is not None:
+            tail = vp.log_path.read_text(errors="replace").strip()[-400:]
+            raise RuntimeError(
+                f"vehicle SITL of agent {vp.agent_id} did not start ({vp.log_path}): {tail}"
+            )
+        ready, _, _ = select.select([fd], [], [], min(left, 0.1))
+        if ready:
+            chunk = os.read(fd, 4096)
+            if not chunk:
+                continue
+            buf += chunk
+    line = json.loads(buf.split(b"\n", 1)[0])
+    return str(line["conn"])
+
+
+def stop_vehicles(procs: Sequence[VehicleProc], grace: float = 5.0) -> None:
+    for vp in procs:
+        if vp.proc.poll() is None:
+            _killpg(vp.proc.pid, signal.SIGTERM)
+    deadline = time.monotonic() + grace
+    for vp in procs:
+        try:
+            vp.proc.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            _killpg(vp.proc.pid, signal.SIGKILL)
+            vp.proc.wait()
+        vp.exit_code = vp.proc.returncode
+        if vp.proc.stdout is not None:
+            vp.proc.stdout.close()
+
+
+def _killpg(pid: int, sig: int) -> None:
+    try:
+        os.killpg(pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+# -- metrics ----------------------------------------------------------------------------------
+
+
+def load_record(path: Path) -> dict[str, Any] | None:
+    try:
+        with np.load(path) as z:
+            data = {k: z[k] for k in z.files}
+    except (OSError, ValueError, KeyError):
+        return None
+    data["meta"] = json.loads(str(data.get("meta", "{}")))
+    return data
+
+
+def formation_errors(sc: Scenario, rec: Mapping[str, Any], offset: Sequence[float]) -> np.ndarray:
+    """pos - offset - y0 at each sample's own stamp (rows, 3); NaN where there is no sample."""
+    leader = sc.leader()
+    ref = [0.0] * (sc.m * (sc.n + 1))
+    stamps = np.asarray(rec["stamp"], dtype=float)
+    y0 = np.full((len(stamps), 3), np.nan)
+    for k, s in enumerate(stamps):
+        if math.isfinite(s):
+            leader.derivatives(float(s), ref)
+            y0[k] = ref[0 :: sc.n + 1]
+    return np.asarray(rec["pos"], dtype=float) - np.asarray(offset, dtype=float)[None, :] - y0
+
+
+def _rms(err: np.ndarray, mask: np.ndarray) -> float | None:
+    sq = np.sum(err[mask] ** 2, axis=1)
+    sq = sq[np.isfinite(sq)]
+    if not sq.size:
+        return None
+    return float(np.sqrt(np.mean(sq)))
+
+
+def vehicle_metrics(
+    sc: Scenario, plan: VehiclePlan, folder: Path, mode: str, extra: Mapping[str, Any]
+) -> dict[str, Any]:
+    """metrics.json of a vehicle run from the agents' flight records (vehicle-<i>.npz)."""
+    ids = sc.agent_ids
+    records = {i: load_record(folder / RECORD_NAME.format(id=i)) for i in ids}
+    have = [i for i in ids if records[i] is not None]
+    steps = sc.steps
+    t = np.arange(steps) * sc.dt
+    leader = sc.leader()
+    ref = [0.0] * (sc.m * (sc.n + 1))
+    y0 = np.zeros((steps, 3))
+    for k in range(steps):
+        leader.derivatives(float(t[k]), ref)
+        y0[k] = ref[0 :: sc.n + 1]
+    errors = {i: formation_errors(sc, records[i], plan.offsets[i]) for i in have}
+    # compute_metrics wants y (T, N, 3) on one grid: y = y0(t_k) + the stamp-exact error.
+    y = (
+        np.stack([y0 + errors[i][:steps] for i in have], axis=1)
+        if have
+        else np.zeros((steps, 0, 3))
+    )
+    u = np.stack([records[i]["u"][:steps] for i in have], axis=1) if have else y
+    edges = {e: w for e, w in sc.edges.items() if e[0] in have and e[1] in have}
+    b = {i: v for i, v in sc.b.items() if i in have}
+    # Rows without a sample (before the first one, a stale vehicle) are left out, not diverged.
+    finite_rows = np.all(np.isfinite(y), axis=(1, 2)) if have else np.zeros(steps, bool)
+    window = sc.rms_window
+    if have and b:
+        part = compute_metrics(
+            scenario=sc.name,
+            mode=mode,
+            ids=have,
+            t=t[finite_rows],
+            y=y[finite_rows],
+            y0=y0[finite_rows],
+            u=np.nan_to_num(u[finite_rows]),
+            edges=edges,
+            b=b,
+            window=window,
+            steps=steps,
+        )
+    else:
+        part = {"rms_consensus": [None] * len(have), "max_abs_u": [None] * len(have)}
+    mask = window_mask(t, window)
+    rms_tracking = {i: _rms(errors[i][:steps], mask) for i in have}
+    window_samples = {
+        i: int(np.sum(np.isfinite(errors[i][:steps][mask]).all(axis=1))) for i in have
+    }
+    d_steps = direct_steps(sc, plan)
+    dwin = direct_window(sc, plan)
+    rms_direct: dict[int, float | None] = {}
+    for i in have:
+        rows = len(records[i]["t"])
+        td = np.arange(rows) * sc.dt
+        dmask = window_mask(td, dwin) & (np.asarray(records[i]["mode"]) == DIRECT)
+        rms_direct[i] = _rms(errors[i], dmask) if d_steps else None
+    index = {i: k for k, i in enumerate(have)}
+
+    def per_agent(values: Mapping[int, Any] | Sequence[Any]) -> list[Any]:
+        if isinstance(values, Mapping):
+            return [values.get(i) for i in ids]
+        return [values[index[i]] if i in index else None for i in ids]
+
+    modes = {}
+    for i in have:
+        m = np.asarray(records[i]["mode"][:steps])
+        modes[str(i)] = {MODE_NAMES[c]: int(np.sum(m == c)) for c in np.unique(m)}
+    tracking = per_agent(rms_tracking)
+    big = any(
+        np.nanmax(np.abs(errors[i]), initial=0.0) > DIVERGENCE_BOUND for i in have if errors[i].size
+    )
+    diverged = bool(big or any(v is None for v in tracking if v is not None))
+    direct = per_agent(rms_direct)
+    out: dict[str, Any] = {
+        "scenario": sc.name,
+        "mode": mode,
+        "agents": list(ids),
+        "window": [float(window[0]), float(window[1])],
+        "rms_tracking": tracking,
+        "rms_consensus": per_agent(part["rms_consensus"]),
+        "max_abs_u": per_agent(part["max_abs_u"]),
+        "steps": steps,
+        "diverged": diverged,
+        "worst_rms_tracking": max((v for v in tracking if v is not None), default=None),
+        "rms_direct": direct,
+        "direct_window": list(dwin) if d_steps else None,
+        "window_samples": per_agent(window_samples),
+        "missing_records": [i for i in ids if i not in have],
+        "vehicle_modes": modes,
+        "units": "m (3-D formation error from the vehicles' reported positions)",
+    }
+    out["formation_ok"] = formation_ok(plan, tracking, direct)
+    out.update(extra)
+    return out
+
+
+def formation_ok(
+    plan: VehiclePlan, tracking: Sequence[float | None], direct: Sequence[float | None]
+) -> bool | None:
+    """The ``[formation]`` acceptance: every agent within max_rms and max_ratio_direct."""
+    if plan.max_rms is None and plan.max_ratio_direct is None:
+        return None
+    if any(v is None for v in tracking):
+        return False
+    if plan.max_rms is not None and any(v > plan.max_rms for v in tracking):
+        return False
+    if plan.max_ratio_direct is not None:
+        if any(d is None for d in direct):
+            return False
+        if any(v > plan.max_ratio_direct * d for v, d in zip(tracking, direct, strict=True)):
+            return False
+    return True
+
+
+# -- swarm run with vehicles ------------------------------------------------------------------
+
+
+def add_run_args(p: argparse.ArgumentParser) -> None:
+    """The vehicle flags of ``swarm run``."""
+    g = p.add_argument_group("vehicles (scenarios with a [vehicles] table)")
+    g.add_argument(
+        "--vehicles",
+        default=None,
+        metavar="CONN,...",
+        help="fly these running vehicles (one MAVLink connection per agent, in [[agents]] "
+        "order) instead of starting the built-in vehicle SITLs",
+    )
+    _add_flight_args(g)
+
+
+def uses_vehicles(sc: Scenario, args: argparse.Namespace) -> bool:
+    return has_vehicles(sc) or bool(getattr(args, "vehicles", None))
+
+
+def parse_vehicles(text: str, ids: Sequence[int]) -> list[str]:
+    conns = [c.strip() for c in text.split(",") if c.strip()]
+    if len(conns) != len(ids):
+        raise ValueError(
+            f"--vehicles lists {len(conns)} connection(s) for {len(ids)} agents "
+            f"(one per agent, in [[agents]] order: {', '.join(map(str, ids))})"
+        )
+    return conns
+
+
+def _launcher_base() -> type:
+    from .run import Launcher
+
+    return Launcher
+
+
+class VehicleLauncher(_launcher_base()):  # type: ignore[misc]
+    """``swarm run`` for vehicles: SITLs (or ``--vehicles``), recorder, leader, agents; no plant."""
+
+    def __init__(self, sc: Scenario, args: argparse.Namespace) -> None:
+        mode = args.mode or sc.bus.get("mode")
+        if mode not in (None, "realtime"):
+            raise ValueError(f"vehicles fly in realtime: --mode {mode} is not possible")
+        args.mode = "realtime"
+        super().__init__(sc, args)
+        self.plan = vehicle_plan(sc)
+        self.builtin = not getattr(args, "vehicles", None)
+        self.conns: list[str] = []
+        if not self.builtin:
+            self.conns = parse_vehicles(args.vehicles, sc.agent_ids)
+        elif any(self.plan.vehicles[i].conn for i in sc.agent_ids):
+            missing = [i for i in sc.agent_ids if not self.plan.vehicles[i].conn]
+            if missing:
+                raise ValueError(f"agents {missing} have no vehicle.conn (give all, or none)")
+            self.builtin = False
+            self.conns = [str(self.plan.vehicles[i].conn) for i in sc.agent_ids]
+        self.sims: list[VehicleProc] = []
+        self.tolerated: dict[tuple[str, int, int], str] = {}
+
+    def build_parts(self) -> None:
+        super().build_parts()
+        a = self.args
+        self.parts = [p for p in self.parts if p.role != "plant"]
+        conn = dict(zip(self.sc.agent_ids, self.conns, strict=True))
+        for part in self.parts:
+            if part.role != "agent":
+                continue
+            part.argv += ["--mavlink", conn[part.id]]
+            if a.arm or self.builtin:
+                part.argv.append("--arm")
+            if a.takeoff is not None:
+                part.argv += ["--takeoff", str(a.takeoff)]
+            if a.no_land:
+                part.argv.append("--no-land")
+
+    def run(self) -> int:
+        try:
+            if self.builtin:
+                # The vehicles are the physics: one level above the agents, like the plant.
+                rt = self.args.rt_priority + 1 if self.args.rt_priority else None
+                self.sims = start_vehicles(self.sc, self.plan, self.args.overrides, self.logs, rt)
+                self.conns = [vp.conn for vp in self.sims]
+            return super().run()
+        finally:
+            stop_vehicles(self.sims)
+
+    def write_processes(self) -> None:
+        super().write_processes()
+        if not self.sims:
+            return
+        from .common import write_json
+
+        path = self.out / "processes.json"
+        rows = json.loads(path.read_text())
+        rows += [
+            {"role": "vehicle", "id": vp.agent_id, "pid": vp.proc.pid, "conn": vp.conn}
+            for vp in self.sims
+        ]
+        write_json(path, rows)
+
+    def run_complete(self) -> bool:
+        # Done when every agent has exited (landed, or failed: its vehicle is in failsafe).
+        return all(p.exit_code is not None for p in self.parts if p.role == "agent")
+
+    def tolerate(self, part: Any) -> bool:
+        # The others are in the air: a failed part is named, never a reason to stop them.
+        key = (part.role, part.id, part.pid)
+        if key not in self.tolerated:
+            self.tolerated[key] = part.describe_exit()
+            print(
+                f"swarm run: {part.name} (pid {part.pid}) {part.describe_exit()}; the other "
+                "vehicles fly on",
+                file=sys.stderr,
+            )
+        return True
+
+    def finish(self) -> int:
+        from .common import fmt, write_json
+        from .processes import read_report
+
+        sc = self.sc
+        agents = {i: read_report(self.out, "agent", i) or {} for i in sc.agent_ids}
+        counters = {i: (r.get("counters") or self.health.get(i, {})) for i, r in agents.items()}
+        loops = {i: r.get("loop") or {} for i, r in agents.items()}
+        failed = [
+            {"role": p.role, "id": p.id, "pid": p.pid, "exit": p.describe_exit()}
+            for p in self.parts
+            if p.exit_code not in (0, None) and not p.stopped_by_us
+        ]
+        extra = {
+            "dt": sc.dt,
+            "vehicles": [
+                {
+                    "agent": i,
+                    "conn": c,
+                    "autopilot": (agents[i].get("vehicle") or {}).get("autopilot"),
+                    "landed": (agents[i].get("vehicle") or {}).get("landed"),
+                    "exit_code": agents[i].get("exit_code"),
+                }
+                for i, c in zip(sc.agent_ids, self.conns, strict=True)
+            ],
+            "builtin_sitl": self.builtin,
+            "per_agent": {str(i): counters[i] for i in sc.agent_ids},
+            "overruns": [int(loops[i].get("overruns", 0)) for i in sc.agent_ids],
+            "loop_jitter_us_p99": [loops[i].get("loop_jitter_us_p99") for i in sc.agent_ids],
+            "rejected_messages": [
+                int(counters[i].get("rejected_messages", 0)) for i in sc.agent_ids
+            ],
+            "processes": [
+                {"role": p.role, "id": p.id, "pid": p.pid, "exit_code": p.exit_code}
+                for p in self.parts
+            ],
+            "failed_parts": failed,
+            "recorded": self.recorder,
+            "listen": self.listen,
+            "ns": self.ns,
+            "overrides": list(self.args.overrides),
+        }
+        metrics = vehicle_metrics(sc, self.plan, self.out, self.mode, extra)
+        write_json(self.out / "metrics.json", metrics)
+        if self.args.json:
+            print(json.dumps(metrics, indent=2))
+        else:
+            print(f"{sc.name} (vehicles, {self.mode}): window {metrics['window']}")
+            print("agent  rms_tracking  rms_direct  max_abs_u  landed")
+            for k, i in enumerate(sc.agent_ids):
+                print(
+                    f"{i:>5}  {fmt(metrics['rms_tracking'][k]):>12}  "
+                    f"{fmt(metrics['rms_direct'][k]):>10}  {fmt(metrics['max_abs_u'][k]):>9}  "
+                    f"{extra['vehicles'][k]['landed']}"
+                )
+            if metrics["formation_ok"] is not None:
+                print(f"formation_ok: {metrics['formation_ok']}")
+            print(f"wrote {self.out}/metrics.json, vehicle-<i>.npz, processes.json, logs/")
+        if failed:
+            names = ", ".join(f"{f['role']} {f['id']} ({f['exit']})" for f in failed)
+            print(f"swarm run: failed during the flight: {names}", file=sys.stderr)
+            return 1
+        return 0
