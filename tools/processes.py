@@ -65,7 +65,7 @@ from typing import Any
 import numpy as np
 
 from bus import keys
-from bus.agent_node import AgentNode, StalenessPolicy
+from bus.agent_node import AgentNode, CheckedDecoder, StalenessPolicy
 from bus.codec import Decoder, encode_cmd, encode_health, encode_meas, encode_ref
 from bus.faults import FaultPlan
 from bus.messages import SeqCounter
@@ -721,11 +721,22 @@ class PlantProcess(_Part):
         self.step = k + 1
         return True
 
-    def _take_cmd(self, i: int, payload: bytes) -> int | None:
-        """Decode agent i's cmd into ``self.u``; returns its step, None if rejected."""
+    def _take_cmd(self, i: int, payload: bytes, now: float | None = None) -> int | None:
+        """Decode agent i's cmd into ``self.u``; returns its step, None if rejected.
+
+        ``now`` (realtime): a cmd whose stamp or step is off the plant's clock by more than
+        the stamp window is rejected ("stamp_window"); a far-future step would otherwise
+        make every later honest cmd look stale.
+        """
         fields = self.decoder.parse_cmd(payload, i)
         if fields is None:
             return None  # counted in decoder.rejected
+        if now is not None:
+            window = self.opts.stamp_window
+            if abs(fields[1] - now) > window or abs(fields[2] * self.dt - now) > window:
+                rejected = self.decoder.rejected
+                rejected["stamp_window"] = rejected.get("stamp_window", 0) + 1
+                return None
         q = self.index[i]
         step = fields[2]
         if step <= self.last_cmd_step[q]:
@@ -813,7 +824,7 @@ class PlantProcess(_Part):
         def step(k_loop: int, _deadline: float) -> bool:
             k = min(k0 + k_loop, self.steps)
             for _kind, i, payload in self.inbox.take():
-                cmd_step = self._take_cmd(i, payload)
+                cmd_step = self._take_cmd(i, payload, k * self.dt)
                 if cmd_step is not None and cmd_step < k - 1:
                     self.counters["cmd_late_steps"] += k - 1 - cmd_step
             # Integrate every period since the last one (several after a late wake-up),
@@ -1024,11 +1035,13 @@ class AgentProcess(_Part):
         self.neighbours = list(sc.neighbours(agent_id))
         self.hears_leader = self.node.hears_leader
         # Step peeks of raw payloads (lockstep arrivals); their counts are not reported.
-        self.peek = Decoder(sc.n, sc.m)
+        self.peek = CheckedDecoder(sc.n, sc.m)  # the node's checks, so a peek never admits more
         self.cmd_check = Decoder(sc.n, sc.m)
         self.fallback_seq = SeqCounter()
         self.zero_u = [0.0] * sc.m
-        self.counters.update({"cmd_invalid_zeroed": 0, "steps_without_meas": 0})
+        self.counters.update(
+            {"cmd_invalid_zeroed": 0, "steps_without_meas": 0, "meas_late_steps": 0}
+        )
         self.pub_state: Any = None
         self.pub_cmd: Any = None
         self.pub_health: Any = None
@@ -1214,6 +1227,7 @@ class AgentProcess(_Part):
         phase_ns = round(self.opts.phase_s * 1e9)
         loop, k0, start_ns = self.start_realtime(t0_ns, phase_ns, clock)
         node, dt, c = self.node, self.dt, self.counters
+        node.set_stamp_window(self.opts.stamp_window)  # one clock: inputs stamped near now
 
         def step(k_loop: int, _deadline: float) -> bool:
             k = k0 + k_loop
@@ -1231,6 +1245,14 @@ class AgentProcess(_Part):
             if node.meas_step < 0:
                 c["steps_without_meas"] += 1  # nothing to sense yet: publish nothing
                 return True
+            if not node.measurement_fresh(t):
+                # No state from old data; the cmd holds the last output, then zero.
+                self.pub_cmd.put(self._checked_cmd(node.act_without_measurement(t, k), t, k))
+                self.step = k
+                self._maybe_health(k)
+                return k < self.steps - 1
+            if node.meas_step < k:
+                c["meas_late_steps"] += 1  # the plant's meas of step k was not in: older one
             self.pub_state.put(node.sense(t, k))
             self.pub_cmd.put(self._checked_cmd(node.act(t, k), t, k))
             self.step = k
