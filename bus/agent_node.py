@@ -23,12 +23,25 @@ Staleness policy (``[staleness]`` in a scenario; every sample carries its stamp)
   ``hold_steps``), and visible in the health message and ``metrics.json``.
 An agent cannot see the whole graph, so "stays connected to the leader" is
 checked locally: it drops an edge only while it keeps some other input.
+
+Measurement loss: with no measurement newer than ``measurement_timeout`` the agent
+does not run the law on old data; it holds its last output for ``measurement_hold``
+seconds, then outputs zero (SITL; a vehicle's runtime asks the autopilot for a hold
+when ``measurement_status`` says "lost"). Each transition is logged once and counted
+(``meas_hold_steps``, ``meas_zero_steps``, ``meas_lost_events``); when measurements
+come back the controller restarts clean (observers re-initialised, gains reset).
+
+Message checks on top of the codec's and the tables' (``CheckedDecoder``): a sequence
+number ahead of the wall clock (``SeqCounter`` counts from it) is "future_seq", and
+with ``set_stamp_window`` (realtime) a stamp further than the window from the
+receiver's clock is "stamp_window"; both counted with the other rejection reasons.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -81,6 +94,56 @@ class StalenessPolicy:
             raise ValueError(f"staleness.policy must be one of {POLICIES}, got {self.policy!r}")
 
 
+# SeqCounter starts at the wall clock in us and counts one per message (far below 1 MHz), so
+# an honest seq is never ahead of the receiver's wall clock by more than the clocks' offset.
+SEQ_HORIZON_US = 60_000_000
+CHECK_REASONS = ("future_seq", "stamp_window")
+MEAS_STATUSES = ("ok", "holding", "lost")
+
+
+class CheckedDecoder(Decoder):
+    """A ``Decoder`` that also rejects seqs from the future and (optionally) stamps off-clock.
+
+    ``rejected`` may be shared with a table (``NeighbourTable.rejected``), so every
+    reason is counted in one place. ``now`` is the receiver's swarm time, set by the
+    caller before a message is offered; ``stamp_window`` None disables the stamp check
+    (lockstep: time is simulated and every step is checked by its number).
+    """
+
+    __slots__ = ("now", "stamp_window")
+
+    def __init__(self, n: int, m: int = 1, rejected: dict[str, int] | None = None) -> None:
+        super().__init__(n, m)
+        if rejected is not None:
+            rejected.update({k: rejected.get(k, 0) for k in self.rejected})
+            self.rejected = rejected
+        for reason in CHECK_REASONS:
+            self.rejected.setdefault(reason, 0)
+        self.now = 0.0
+        self.stamp_window: float | None = None
+
+    def _checked(self, fields: Any) -> Any:
+        if fields is None:
+            return None
+        if fields[0] > time.time_ns() // 1000 + SEQ_HORIZON_US:
+            self.rejected["future_seq"] += 1
+            return None
+        window = self.stamp_window
+        if window is not None and abs(fields[1] - self.now) > window:
+            self.rejected["stamp_window"] += 1
+            return None
+        return fields
+
+    def parse_state_v(self, payload: bytes, key_sender: int) -> Any:
+        return self._checked(super().parse_state_v(payload, key_sender))
+
+    def parse_ref(self, payload: bytes, key_sender: int = LEADER_ID) -> Any:
+        return self._checked(super().parse_ref(payload, key_sender))
+
+    def parse_meas(self, payload: bytes, key_sender: int) -> Any:
+        return self._checked(super().parse_meas(payload, key_sender))
+
+
 def _positive(name: str, v: Any) -> float:
     if isinstance(v, bool) or not isinstance(v, int | float) or not v > 0 or not math.isfinite(v):
         raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
@@ -112,7 +175,14 @@ class AgentNode:
         self.offset = [float(v) for v in offset] if offset is not None else [0.0] * c.m
         if len(self.offset) != c.m:
             raise ValueError(f"agent {self.id}: offset needs {c.m} values, got {len(self.offset)}")
-        self.meas_decoder = Decoder(c.n, c.m)
+        self.meas_decoder = CheckedDecoder(c.n, c.m)
+        self.table.decoder = CheckedDecoder(c.n, c.m, self.table.rejected)
+        self.leader.decoder = CheckedDecoder(c.n, c.m, self.leader.rejected)
+        self._checks = (self.meas_decoder, self.table.decoder, self.leader.decoder)
+        self.meas_status = "ok"
+        self.meas_hold_steps = 0
+        self.meas_zero_steps = 0
+        self.meas_lost_events = 0
         self.meas_stamp = -math.inf
         self.meas_step = -1
         self._active: list[NeighbourSlot] = []
@@ -129,23 +199,33 @@ class AgentNode:
         self.meas_stale = 0
 
     # -- bus in ---------------------------------------------------------------------------
+    def set_stamp_window(self, window: float | None) -> None:
+        """Realtime: reject inputs stamped more than ``window`` s from ``now`` (None: off)."""
+        if window is not None and not (window > 0 and math.isfinite(window)):
+            raise ValueError(f"stamp window must be a finite number > 0, got {window!r}")
+        for decoder in self._checks:
+            decoder.stamp_window = window
+
     def receive_state(self, sender: int, payload: bytes, now: float) -> None:
         ch = self.channels.get(sender)
         if ch is None:
             self.table.offer(payload, sender, now)  # counted as not_neighbour
         elif ch.passthrough:
+            self.table.decoder.now = now
             self.table.offer(payload, sender, now)
         else:
             ch.submit(now, payload)
 
     def receive_ref(self, payload: bytes, now: float) -> None:
         if self.leader_channel.passthrough:
+            self.leader.decoder.now = now
             self.leader.offer(payload, now)
         else:
             self.leader_channel.submit(now, payload)
 
     def deliver(self, now: float) -> None:
         """Move what the fault channels release by ``now`` into the tables."""
+        self.table.decoder.now = self.leader.decoder.now = now
         for j, ch in self.channels.items():
             if ch.passthrough:
                 continue
@@ -158,6 +238,7 @@ class AgentNode:
 
     def receive_meas(self, payload: bytes, now: float) -> bool:
         """The plant's measurement of this agent -> controller.meas (formation offset removed)."""
+        self.meas_decoder.now = now
         fields = self.meas_decoder.parse_meas(payload, self.id)
         if fields is None:
             self.meas_rejected += 1
@@ -179,6 +260,50 @@ class AgentNode:
             meas[a * n] -= self.offset[a]
         self.meas_stamp = stamp
         self.meas_step = step
+
+    # -- measurement loss -----------------------------------------------------------------
+    def measurement_fresh(self, t: float) -> bool:
+        """A measurement at most ``measurement_timeout`` old; a return restarts the law clean."""
+        fresh = self.meas_step >= 0 and t - self.meas_stamp <= self.policy.measurement_timeout
+        if fresh and self.meas_status != "ok":
+            # Observers and integrators describe the time before the gap: start over.
+            self.controller.reset()
+            log.warning(
+                "agent %d: measurement back at t = %.3f s: controller re-initialised", self.id, t
+            )
+            self.meas_status = "ok"
+        return fresh
+
+    def act_without_measurement(self, t: float, step: int) -> bytes:
+        """No fresh measurement: the last output for ``measurement_hold`` s, then zero."""
+        pol, u = self.policy, self.controller.u
+        age = t - self.meas_stamp
+        if self.meas_status == "ok":
+            self.meas_lost_events += 1
+        if age <= pol.measurement_timeout + pol.measurement_hold:
+            if self.meas_status != "holding":
+                log.warning(
+                    "agent %d: no measurement for %.3f s (timeout %.3f s): holding the last "
+                    "output for %.3f s",
+                    self.id,
+                    age,
+                    pol.measurement_timeout,
+                    pol.measurement_hold,
+                )
+                self.meas_status = "holding"
+            self.meas_hold_steps += 1
+        else:
+            if self.meas_status != "lost":
+                log.warning(
+                    "agent %d: no measurement for %.3f s: measurement lost, output zero",
+                    self.id,
+                    age,
+                )
+                self.meas_status = "lost"
+            for a in range(self.m):
+                u[a] = 0.0
+            self.meas_zero_steps += 1
+        return encode_cmd(self.id, self._seq_cmd.next(), t, step, u)
 
     # -- firmware -------------------------------------------------------------------------
     def sense(self, t: float, step: int) -> bytes:
@@ -275,6 +400,9 @@ class AgentNode:
             "numeric_faults": self.controller.numeric_faults,
             "lost_events": self.lost_events,
             "hold_steps": self.hold_steps,
+            "meas_lost_events": self.meas_lost_events,
+            "meas_hold_steps": self.meas_hold_steps,
+            "meas_zero_steps": self.meas_zero_steps,
             "dropped_edge_steps": self.dropped_edges_steps,
             **rejected,
         }
