@@ -608,9 +608,14 @@ def swarm_run(
 
 def bench_lockstep(sizes: Sizes, tmp: Path) -> dict[str, Any]:
     out = tmp / "lockstep"
+    overrides = _window(sizes.lockstep_duration)
+    sc = load("paper_case1", overrides)
+    listen = f"tcp/127.0.0.1:{free_port()}"
+    sampler = _CpuSampler(out, listen, len(sc.agent_ids), sc.steps, sc)
     code, metrics, wall, err = swarm_run(
-        "paper_case1", out, "lockstep", _window(sizes.lockstep_duration)
+        "paper_case1", out, "lockstep", overrides, listen=listen, on_started=sampler.start
     )
+    cpu_window = sampler.join()
     if code != 0 or metrics is None:
         raise RuntimeError(f"swarm run lockstep exited {code}: {err}")
     cpu = {
@@ -625,6 +630,7 @@ def bench_lockstep(sizes: Sizes, tmp: Path) -> dict[str, Any]:
             "command_wall_s": wall,
             "cpu_s": cpu,
             "max_rms_tracking": max(metrics["rms_tracking"]),
+            "cpu_window": cpu_window,
         },
     }
 
@@ -675,6 +681,29 @@ def ring_chords_scenario(n_agents: int, duration: float, dt: float = 0.001) -> s
             f"x0 = [{0.5 * math.cos(phase):.4f}, 0.0]",
         ]
     return "\n".join(lines) + "\n"
+
+
+def thread_cpu_s(pid: int) -> dict[str, float]:
+    """CPU seconds of a process's threads, summed by thread name with digits stripped
+    (Zenoh's runtimes name theirs, e.g. ``rx-0``, ``tx-1``, ``app-2``; Python's is the
+    program name)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    out: dict[str, float] = {}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
+        except OSError:
+            continue
+        name = stat[stat.index("(") + 1 : stat.rindex(")")]
+        fields = stat[stat.rindex(")") + 2 :].split()
+        cpu = (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+        group = "main" if tid == str(pid) else name.rstrip("0123456789-_") or name
+        out[group] = out.get(group, 0.0) + cpu
+    return out
 
 
 class _CpuSampler:
@@ -751,21 +780,33 @@ class _CpuSampler:
                     if low >= marks[len(samples)]:
                         now = time.monotonic()
                         cpu: dict[str, float] = {}
+                        threads: dict[str, dict[str, float]] = {}
                         for name, pid in self._pids().items():
                             try:
                                 ct = psutil.Process(pid).cpu_times()
                                 cpu[name] = ct.user + ct.system
                             except psutil.Error:
-                                pass
-                        samples.append((now, cpu))
+                                continue
+                            if name in ("plant", "leader", "agent 1"):
+                                threads[name] = thread_cpu_s(pid)
+                        samples.append((now, cpu, threads))
                     time.sleep(0.02)
         except Exception as exc:  # a failed sample must not fail the search
             self.result = {"error": repr(exc)}
             return
         if len(samples) == 2:
-            (w0, c0), (w1, c1) = samples
+            (w0, c0, t0), (w1, c1, t1) = samples
             span = w1 - w0
             rates = {k: (c1[k] - c0[k]) / span for k in c1 if k in c0 and span > 0}
+            per_thread = {
+                proc: {
+                    g: (t1[proc][g] - t0[proc].get(g, 0.0)) / span
+                    for g in sorted(t1[proc], key=lambda g: -t1[proc][g])
+                    if span > 0
+                }
+                for proc in t1
+                if proc in t0
+            }
             agents = [v for k, v in rates.items() if k.startswith("agent")]
             self.result = {
                 "window_s": span,
@@ -773,6 +814,7 @@ class _CpuSampler:
                 "cpu_per_agent_max": max(agents) if agents else None,
                 "cpu_plant": rates.get("plant"),
                 "cpu_leader": rates.get("leader"),
+                "cpu_by_thread": per_thread,
             }
 
 
@@ -875,17 +917,17 @@ def bench_bare_zenoh(sizes: Sizes) -> dict[str, Any]:
 
     size = 3
     ports = [free_port() for _ in range(size)]
-    t0_ns = time.monotonic_ns() + 3_000_000_000  # time for the three to start and mesh
     procs = []
     for i in range(size):
         argv = ["bare-ring", "--index", str(i), "--size", str(size)]
         argv += ["--listen", f"tcp/127.0.0.1:{ports[i]}", "--seconds", str(sizes.bare_seconds)]
-        argv += ["--t0-ns", str(t0_ns), "--payload-bytes", str(state_payload_bytes(3, 1))]
+        argv += ["--payload-bytes", str(state_payload_bytes(3, 1))]
         if i > 0:
             argv += ["--connect", f"tcp/127.0.0.1:{ports[0]}"]
         procs.append(
             subprocess.Popen(
                 _worker(*argv),
+                stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
                 stderr=subprocess.PIPE,
                 text=True,
@@ -895,6 +937,16 @@ def bench_bare_zenoh(sizes: Sizes) -> dict[str, Any]:
         )
     results = []
     try:
+        for p in procs:
+            assert p.stdout is not None
+            if '"ready"' not in p.stdout.readline():
+                raise RuntimeError(f"bare ring worker did not start: {p.stderr.read()[-300:]}")
+        time.sleep(1.0)  # the three sessions mesh (gossip) and see each other's subscribers
+        t0_ns = time.monotonic_ns() + 200_000_000
+        for p in procs:
+            assert p.stdin is not None
+            p.stdin.write(f"{t0_ns}\n")
+            p.stdin.flush()
         for p in procs:
             out, err = p.communicate(timeout=sizes.bare_seconds + 60)
             results.append(_last_json(out, f"bare ring worker ({err[-300:]})"))

@@ -320,17 +320,23 @@ def bare_ring(args: argparse.Namespace) -> int:
         loop = FixedStepLoop(0.001, spin_s=0.0, disable_gc=True)
         n_steps = round(args.seconds / 0.001)
 
-        def step(_k: int, _t: float) -> None:
+        def step(k: int, _t: float) -> bool:
             pub.put(payload)
+            # By deadline index: a fixed wall-clock span however many deadlines are missed.
+            return k < n_steps - 1
 
-        start_ns = args.t0_ns
-        while time.monotonic_ns() < start_ns - 50_000_000:
-            time.sleep(0.01)
+        # Ready: the bench answers with t0 (integer monotonic ns) once all three are.
+        _emit({"ready": True})
+        line = sys.stdin.readline()
+        try:
+            start_ns = int(line)
+        except ValueError:
+            raise SystemExit(f"bare-ring: t0 on stdin must be integer ns, got {line!r}") from None
         # CPU of the whole process (Zenoh's threads included) over the loop only.
         r0 = resource.getrusage(resource.RUSAGE_SELF)
         w0 = time.monotonic()
         received0 = received[0]
-        stats = loop.run(step, max_steps=n_steps, start_ns=start_ns)
+        stats = loop.run(step, start_ns=start_ns)
         r1 = resource.getrusage(resource.RUSAGE_SELF)
         wall = time.monotonic() - w0
         got = received[0] - received0
@@ -348,8 +354,9 @@ def bare_ring(args: argparse.Namespace) -> int:
             "user_s": r1.ru_utime - r0.ru_utime,
             "system_s": r1.ru_stime - r0.ru_stime,
             "wall_s": wall,
-            "received_per_step": got / max(1, stats.steps),
+            "received_per_ms": got / (wall * 1000) if wall > 0 else None,
             "overruns": stats.overruns,
+            "steps": stats.steps,
         }
     )
     return 0
@@ -384,7 +391,6 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--listen", default="")
     b.add_argument("--connect", default="")
     b.add_argument("--seconds", type=float, default=10.0)
-    b.add_argument("--t0-ns", type=int, required=True)
     b.add_argument("--payload-bytes", type=int, default=64)
     return p
 
