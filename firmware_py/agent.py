@@ -198,12 +198,19 @@ class AgentController:
             self.v_stamp = t
             self.v_valid = True
 
-    def leader_estimate_at(self, t: float, out: list[float]) -> bool:
-        """The leader estimate predicted to ``t`` (for publishing with the state)."""
+    def leader_estimate_at(self, t: float, out: list[float], max_age: float = 0.1) -> bool:
+        """The leader estimate predicted to ``t`` (for publishing with the state).
+
+        False when the estimate is older than ``max_age`` (the agent held, cut off
+        from every input): a Taylor prediction over seconds is garbage, and a
+        neighbour would track it after the link heals.
+        """
         if not self.v_valid:
             return False
         n2 = self.n + 2
         tau = t - self.v_stamp
+        if tau > max_age:
+            return False
         buf = self._vtmp
         for a in range(self.m):
             base = a * n2
