@@ -962,9 +962,68 @@ def bench_bare_zenoh(sizes: Sizes) -> dict[str, Any]:
     }
 
 
+# -- codec: the project's hot path vs an optimised variant ------------------------------------
+
+_PACKER: Any = None
+
+
+def encode_state_variant(
+    sender: int,
+    seq: int,
+    stamp: float,
+    step: int,
+    x: list[float],
+    nu: list[float],
+    v: list[float] | None = None,
+) -> bytes:
+    """Byte-identical to ``bus.codec.encode_state`` for lists of floats, measured as the
+    suggested change: one reused ``msgpack.Packer`` instead of ``packb`` (which builds a
+    Packer per call) and no copy of vectors that already are lists of floats."""
+    global _PACKER
+    if _PACKER is None:
+        import msgpack
+
+        _PACKER = msgpack.Packer(autoreset=True)
+    from bus.messages import KIND_STATE, SCHEMA_VERSION
+
+    def floats(values: Any) -> list[float]:
+        if type(values) is list and all(type(e) is float for e in values):
+            return values
+        tolist = getattr(values, "tolist", None)
+        return list(map(float, tolist() if tolist is not None else values))
+
+    msg = [SCHEMA_VERSION, KIND_STATE, sender, seq, float(stamp), step, floats(x), floats(nu)]
+    if v:
+        msg.append(floats(v))
+    return _PACKER.pack(msg)
+
+
+def bench_codec(repeat: int = 5, number: int = 20_000) -> dict[str, Any]:
+    """Per-message microseconds (best of ``repeat``) of the state encode/decode hot path."""
+    import timeit
+
+    from bus.codec import Decoder, encode_state
+    from tools.bench_workers import state_vectors
+
+    x, nu, v = state_vectors(3, 1)
+    payload = encode_state(2, 1, 0.5, 1, x, nu, v)
+    if encode_state_variant(2, 1, 0.5, 1, x, nu, v) != payload:
+        raise RuntimeError("encode_state_variant is not byte-identical to encode_state")
+    decoder = Decoder(3, 1)
+    cases = {
+        "encode_state_us": lambda: encode_state(2, 1, 0.5, 1, x, nu, v),
+        "encode_state_variant_us": lambda: encode_state_variant(2, 1, 0.5, 1, x, nu, v),
+        "parse_state_v_us": lambda: decoder.parse_state_v(payload, 2),
+    }
+    out: dict[str, Any] = {"payload_bytes": len(payload)}
+    for name, fn in cases.items():
+        out[name] = min(timeit.repeat(fn, number=number, repeat=repeat)) / number * 1e6
+    return {"codec_detail": out}
+
+
 # -- the run ----------------------------------------------------------------------------------
 
-SECTION_NAMES = ("firmware", "bus", "loop", "inproc", "lockstep", "swarm", "bare")
+SECTION_NAMES = ("firmware", "codec", "bus", "loop", "inproc", "lockstep", "swarm", "bare")
 
 
 def collect(
@@ -1009,6 +1068,8 @@ def collect(
                 fw2 = bench_firmware(rec2, sizes.firmware_warmup, sizes.firmware_steps)
                 results.update(_prefixed("firmware_", fw))
                 results.update(_prefixed("firmware_output_", fw2))
+            elif name == "codec":
+                results.update(bench_codec(number=2000 if sizes is SMOKE else 20_000))
             elif name == "bus":
                 results.update(bench_bus(sizes))
             elif name == "loop":
