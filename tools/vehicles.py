@@ -113,6 +113,7 @@ FORMATION_KEYS = {"max_rms", "max_ratio_direct"}
 # What a vehicle did at a step (the ``mode`` column of vehicle-<i>.npz).
 FLYING, LAW_HOLD, MISSION_HOLD, STALE_HOLD, DIRECT = 0, 1, 2, 3, 4
 NO_DATA = -1
+WARMUP_MAX_S = 1.0  # longest wait for every neighbour's first state before flying anyway
 MODE_NAMES = {
     FLYING: "consensus",
     LAW_HOLD: "law hold",
@@ -394,8 +395,10 @@ class VehicleAgentProcess(AgentProcess):
         self.events: list[dict[str, Any]] = []
         self.landed: bool | None = None
         self._mode = NO_DATA
+        self._warmed = False
         self.counters.update(
             {
+                "warmup_steps": 0,
                 "consensus_steps": 0,
                 "consensus_refused": 0,
                 "law_hold_steps": 0,
@@ -630,7 +633,14 @@ class VehicleAgentProcess(AgentProcess):
         node.set_measurement(s.axis_major(), t - s.age, k)
         self.pub_state.put(node.sense(t, k))
         mission_ok = mslot.valid and t - mslot.stamp <= node.policy.leader_timeout
-        if not mission_ok:
+        if not self._warm(t):
+            # Start the law only once every input is there: a neighbour appearing in the
+            # first steps is a jump in the consensus error that the sliding variable sees.
+            u = node.controller.hold(t)
+            c["warmup_steps"] += 1
+            link.hold("waiting for the first state of every neighbour")
+            self._set_mode(k, t, LAW_HOLD, "warm-up")
+        elif not mission_ok:
             u = node.controller.hold(t)  # the law's integrators stop with the vehicle
             c["mission_hold_steps"] += 1
             link.hold("no leader reference (mission lost)")
@@ -651,6 +661,15 @@ class VehicleAgentProcess(AgentProcess):
                 self._set_mode(k, t, LAW_HOLD, "consensus output refused")
         self.record.u[k] = u
         self.pub_cmd.put(encode_cmd(self.id, self.cmd_seq.next(), t, k, list(u)))
+
+    def _warm(self, t: float) -> bool:
+        """Every neighbour and (if b_i > 0) the leader heard at least once, or 1 s has passed."""
+        if self._warmed:
+            return True
+        slots_ok = all(s.valid for s in self.node.table.slots)
+        leader_ok = not self.hears_leader or self.node.leader.slot.valid
+        self._warmed = (slots_ok and leader_ok) or t >= WARMUP_MAX_S
+        return self._warmed
 
     def _direct_step(self, k: int) -> None:
         link = self.link
