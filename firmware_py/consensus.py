@@ -79,6 +79,8 @@ class ConsensusErrors:
         "_acc",
         "_x_top_prev",
         "_raw_top_prev",
+        "_now_prev",
+        "step_dt",
         "_rate_stamp",
         "_rate_top",
         "_rate_valid",
@@ -120,6 +122,8 @@ class ConsensusErrors:
 
     def reset(self) -> None:
         self._x_top_prev = math.nan
+        self._now_prev = -math.inf
+        self.step_dt = self.dt
         self._raw_top_prev.clear()
         self.nu_change = 0.0
         self._rate_stamp = -math.inf
@@ -139,6 +143,11 @@ class ConsensusErrors:
         comp = self.compensation
         nm1 = n - 1
         x_top_prev = self._x_top_prev
+        # The previous step's instant: a real-time loop that skipped periods ran
+        # longer than dt since (lockstep: exactly the step, and dt is kept as is).
+        step = now - self._now_prev
+        if 1.5 * dt <= step < 1e3 * dt:
+            dt = step
         if x_top_prev != x_top_prev:  # first step: no history, no jump
             x_top_prev = x[nm1]
         for k in range(n):
@@ -216,6 +225,8 @@ class ConsensusErrors:
         else:
             self.y0n = 0.0
         self._x_top_prev = x[nm1]
+        self._now_prev = now
+        self.step_dt = dt
         self.e_top_prev = top_prev
         self.nu_change = nu_change
         self.nu_sum = nu_sum
@@ -406,6 +417,7 @@ class BarrierConsensusLaw(_ConsensusLaw):
             chi += alpha[k] * sig(e[k], beta[k])  # (20)
         # (24)-(25): s = (h[k] - h[k-1]) / dt with h = e^(n-1) + int chi + s_d, where
         # e^(n-1)[k-1] is recomputed from this step's samples (ConsensusErrors).
+        dt = errors.step_dt  # dt, or the real interval after skipped periods
         if self._started:
             s = (e[n - 1] - errors.e_top_prev) / dt + self.chi + (s_d - self.sd_prev) / dt
             # Remark 5 makes the law use u_j of the previous step, so over the last
