@@ -27,6 +27,7 @@ from typing import Any
 
 import zenoh
 
+from bus import keys
 from bus.transport import Bus
 
 RING_CAPACITY = 256  # samples per key: 0.25 s at 1 kHz
@@ -94,3 +95,23 @@ class PolledInbox:
             time.sleep(_POLL_S)
             self._drain(out)
         return out
+
+
+def decimation_entries(ns: str, agent_ids: list[int], dt: float, every: int) -> dict[str, object]:
+    """Zenoh ingress downsampling of a recorder: about every ``every``-th sample per 1 kHz key.
+
+    The rules (one per exact key, since Zenoh keeps one rate state per rule) cover
+    ``ns/agent/<i>/state``, ``ns/plant/<i>/meas``, ``ns/plant/<i>/cmd`` and
+    ``ns/leader/ref``; health and liveliness pass untouched. Zenoh drops the rest on
+    its receive thread, before any Python runs. A sample is kept when ``(every - 0.5)
+    * dt`` has passed since the last kept one, so arrival jitter below dt/2 keeps
+    exactly every ``every``-th. ``every <= 1``: no rules.
+    """
+    if every <= 1:
+        return {}
+    freq = 1.0 / ((every - 0.5) * dt)
+    exprs = [keys.leader_ref(ns)]
+    for i in agent_ids:
+        exprs += [keys.agent_state(ns, i), keys.plant_meas(ns, i), keys.plant_cmd(ns, i)]
+    rules = [{"key_expr": e, "freq": freq} for e in exprs]
+    return {"downsampling": [{"messages": ["put"], "flows": ["ingress"], "rules": rules}]}

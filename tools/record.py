@@ -39,6 +39,7 @@ from sitl.scenario import Scenario
 from sitl.simulator import Trace
 
 from .common import add_scenario_args, load_scenario, out_dir, write_json
+from .fastpath import decimation_entries
 
 log = logging.getLogger("swarm.record")
 
@@ -697,6 +698,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=0.5,
         help="seconds to keep recording after the plant's token went away",
     )
+    p.add_argument(
+        "--decimate",
+        type=int,
+        default=1,
+        metavar="N",
+        help="keep about every N-th sample of each per-step key (state, meas, cmd, ref), "
+        "dropped inside Zenoh before Python sees it; health and liveliness all kept "
+        "(default 1: everything; swarm run uses 10 in realtime)",
+    )
     p.set_defaults(func=run)
 
 
@@ -715,10 +725,16 @@ def run(args: argparse.Namespace) -> int:
         why[0] = signal.Signals(signum).name
         stop.set()
 
+    if args.decimate < 1:
+        raise ValueError(f"--decimate {args.decimate}: must be an int >= 1")
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     meta = {"scenario": sc.name, "scenario_path": sc.path, "overrides": list(args.overrides)}
+    # Realtime: the recorder must not compete with the loops for CPU (tools/fastpath.py).
+    decimation = decimation_entries(ns, sc.agent_ids, sc.dt, args.decimate)
+    meta["decimate"] = args.decimate
     try:
-        with Bus(make_config(listen=args.listen, connect=args.connect), ns=ns) as bus:
+        config = make_config(listen=args.listen, connect=args.connect, extra=decimation)
+        with Bus(config, ns=ns) as bus:
             with Recorder(bus, folder / RECORDING_NAME, ns, sc.n, sc.m, metadata=meta) as rec:
                 bus.declare_liveliness("recorder", 0)
                 print(

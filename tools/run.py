@@ -94,6 +94,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ns", default=None, help="key namespace (default: the scenario's, or swarm)")
     p.add_argument("--no-record", action="store_true", help="do not start the recorder")
     p.add_argument(
+        "--record-decimate",
+        type=int,
+        default=None,
+        metavar="N",
+        help="the recorder keeps about every N-th sample of each per-step key (swarm record "
+        "--decimate; default 10 in realtime, 1 in lockstep); metrics come from the plant's trace",
+    )
+    p.add_argument(
         "--startup-timeout", type=float, default=60.0, help="seconds for every part to come up"
     )
     p.add_argument(
@@ -312,6 +320,7 @@ class Launcher:
             for expr in self.args.overrides:
                 rec += ["--set", expr]
             rec += ["--out", str(self.out), "--connect", self.listen, "--ns", self.ns]
+            rec += ["--decimate", str(self.record_decimate())]
             for ep in child_listen:
                 rec += ["--listen", ep]
             if self.secure is not None:
@@ -322,6 +331,11 @@ class Launcher:
         for i in self.sc.agent_ids:
             argv = [*py, "agent", *common, "--id", str(i), *self._fault_args()]
             self.parts.append(Part("agent", i, argv, self.logs / f"agent-{i}.log"))
+
+    def record_decimate(self) -> int:
+        """Realtime: 10, so the recorder's share of CPU stays small; lockstep: every sample."""
+        n = self.args.record_decimate
+        return n if n is not None else (10 if self.mode == "realtime" else 1)
 
     # -- lifecycle -----------------------------------------------------------------------------
 
@@ -373,6 +387,11 @@ class Launcher:
         stdin = subprocess.PIPE if self.mode == "realtime" else subprocess.DEVNULL
         # A restarted part appends to its log, after the crashed run's last words.
         part.log_file = open(part.log_path, "ab" if part.restarts else "wb")  # noqa: SIM115 - closed in reap()
+        boost = None
+        if part.restarts and self.mode == "realtime" and self.args.rt_priority:
+            # A restart starts while the swarm's realtime parts fill the CPUs: let its start-up
+            # (imports, session) run below them but above everything else.
+            boost = max(1, self.args.rt_priority - 1)
         part.proc = subprocess.Popen(
             part.argv,
             stdin=stdin if part.role != "recorder" else subprocess.DEVNULL,
@@ -380,6 +399,7 @@ class Launcher:
             stderr=subprocess.STDOUT,
             env=env,
             start_new_session=True,
+            preexec_fn=(lambda: _try_fifo(boost)) if boost else None,
         )
 
     def restart(self, part: Part) -> None:
@@ -729,6 +749,7 @@ class Launcher:
             "secure": self.secure is not None,
             "faults": {str(i): agents[i].get("faults", {}) for i in sc.agent_ids},
             "recorded": self.recorder,
+            "record_decimate": self.record_decimate() if self.recorder else None,
             "listen": self.listen,
             "ns": self.ns,
             "overrides": list(args.overrides),
@@ -773,6 +794,14 @@ def _grant_leader_tick(acl: dict[str, Any], ns: str, tick_id: int) -> None:
     acl["rules"].extend(rules)
     policy = next(p for p in acl["policies"] if p["id"] == "leader-policy")
     policy["rules"].extend(r["id"] for r in rules)
+
+
+def _try_fifo(priority: int) -> None:
+    # In the child before exec: best effort, never fails the spawn.
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError):
+        pass
 
 
 def _accepts_flag(command: str, flag: str) -> bool:
