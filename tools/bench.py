@@ -976,26 +976,28 @@ def encode_state_variant(
     nu: list[float],
     v: list[float] | None = None,
 ) -> bytes:
-    """Byte-identical to ``bus.codec.encode_state`` for lists of floats, measured as the
-    suggested change: one reused ``msgpack.Packer`` instead of ``packb`` (which builds a
-    Packer per call) and no copy of vectors that already are lists of floats."""
+    """Byte-identical to ``bus.codec.encode_state``, measured as the suggested change: one
+    reused ``msgpack.Packer`` instead of ``packb`` (which builds a Packer per call), and
+    no copy of a vector that already is a list of floats."""
     global _PACKER
     if _PACKER is None:
         import msgpack
 
         _PACKER = msgpack.Packer(autoreset=True)
-    from bus.messages import KIND_STATE, SCHEMA_VERSION
-
-    def floats(values: Any) -> list[float]:
-        if type(values) is list and all(type(e) is float for e in values):
-            return values
-        tolist = getattr(values, "tolist", None)
-        return list(map(float, tolist() if tolist is not None else values))
-
-    msg = [SCHEMA_VERSION, KIND_STATE, sender, seq, float(stamp), step, floats(x), floats(nu)]
+    msg = [1, "state", sender, seq, float(stamp), step, _as_floats(x), _as_floats(nu)]
     if v:
-        msg.append(floats(v))
+        msg.append(_as_floats(v))
     return _PACKER.pack(msg)
+
+
+_FLOAT_ONLY = {float}
+
+
+def _as_floats(values: Any) -> list[float]:
+    if type(values) is list and set(map(type, values)) == _FLOAT_ONLY:
+        return values
+    tolist = getattr(values, "tolist", None)
+    return list(map(float, tolist() if tolist is not None else values))
 
 
 def bench_codec(repeat: int = 5, number: int = 20_000) -> dict[str, Any]:
@@ -1015,9 +1017,16 @@ def bench_codec(repeat: int = 5, number: int = 20_000) -> dict[str, Any]:
         "encode_state_variant_us": lambda: encode_state_variant(2, 1, 0.5, 1, x, nu, v),
         "parse_state_v_us": lambda: decoder.parse_state_v(payload, 2),
     }
+    from bus.messages import KIND_STATE, SCHEMA_VERSION
+
+    if (SCHEMA_VERSION, KIND_STATE) != (1, "state"):
+        raise RuntimeError("encode_state_variant is out of date with bus.messages")
     out: dict[str, Any] = {"payload_bytes": len(payload)}
-    for name, fn in cases.items():
-        out[name] = min(timeit.repeat(fn, number=number, repeat=repeat)) / number * 1e6
+    best = dict.fromkeys(cases, math.inf)
+    for _ in range(repeat):  # interleaved, so load changes hit every case alike
+        for name, fn in cases.items():
+            best[name] = min(best[name], timeit.timeit(fn, number=number) / number * 1e6)
+    out.update(best)
     return {"codec_detail": out}
 
 
