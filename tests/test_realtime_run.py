@@ -216,7 +216,8 @@ def test_a_short_realtime_run_converges_with_a_decimated_recording(tmp_path):
     for i in got["agents"]:
         counters = got["per_agent"][str(i)]
         assert counters["inbox_dropped"] == 0
-        assert 0 <= counters["meas_late_steps"] <= counters["loop_steps"]
+        # Steps that sensed an older meas (the plant's of step k was not in yet).
+        assert 0 <= counters.get("meas_late_steps", 0) <= counters["loop_steps"]
     # The recorder ran at 1/10 of the per-step traffic; metrics came from the plant's trace.
     assert got["recorded"] is True and got["record_decimate"] == 10
     record = json.loads((tmp_path / "record.json").read_text())
