@@ -770,30 +770,44 @@ class _CpuSampler:
                 break
             time.sleep(0.1)
         marks = (0.15 * self.steps, 0.85 * self.steps)
-        samples: list[tuple[float, dict[str, float]]] = []
+
+        def take() -> tuple[float, dict[str, float], dict[str, dict[str, float]]] | None:
+            now = time.monotonic()
+            cpu: dict[str, float] = {}
+            threads: dict[str, dict[str, float]] = {}
+            for name, pid in self._pids().items():
+                try:
+                    ct = psutil.Process(pid).cpu_times()
+                except psutil.Error:
+                    return None  # a part already ended: the window is over
+                cpu[name] = ct.user + ct.system
+                if name in ("plant", "leader", "agent 1"):
+                    threads[name] = thread_cpu_s(pid)
+            return now, cpu, threads
+
+        # The first sample at 15 % of the steps; the last at 85 %, or the latest taken
+        # while every part still ran (short runs end between two health messages).
+        first = last = None
         try:
             with Bus(make_config(connect=[self.listen]), ns=keys.DEFAULT_NS) as bus:
                 bus.subscribe(keys.all_agent_health(keys.DEFAULT_NS), on_health)
-                while not self._stop.is_set() and proc.poll() is None and len(samples) < 2:
+                while not self._stop.is_set() and proc.poll() is None:
                     with lock:
                         low = min(steps_seen.values()) if len(steps_seen) == self.n_agents else -1
-                    if low >= marks[len(samples)]:
-                        now = time.monotonic()
-                        cpu: dict[str, float] = {}
-                        threads: dict[str, dict[str, float]] = {}
-                        for name, pid in self._pids().items():
-                            try:
-                                ct = psutil.Process(pid).cpu_times()
-                                cpu[name] = ct.user + ct.system
-                            except psutil.Error:
-                                continue
-                            if name in ("plant", "leader", "agent 1"):
-                                threads[name] = thread_cpu_s(pid)
-                        samples.append((now, cpu, threads))
-                    time.sleep(0.02)
+                    if first is None and low >= marks[0]:
+                        first = take()
+                    elif first is not None:
+                        sample = take()
+                        if sample is None:
+                            break
+                        last = sample
+                        if low >= marks[1]:
+                            break
+                    time.sleep(0.05)
         except Exception as exc:  # a failed sample must not fail the search
             self.result = {"error": repr(exc)}
             return
+        samples = [x for x in (first, last) if x is not None]
         if len(samples) == 2:
             (w0, c0, t0), (w1, c1, t1) = samples
             span = w1 - w0
@@ -849,6 +863,18 @@ def try_swarm_size(n_agents: int, seconds: float, tmp: Path, rt_priority: int) -
     worst = max(fractions) if fractions else 1.0
     plant_loop = metrics.get("plant", {}).get("loop", {})
     ok = code == 0 and not metrics.get("diverged", True) and worst <= 0.01
+    if cpu.get("cpu_per_agent") is None:
+        # Too short for two samples inside the run: whole-process CPU (start-up included).
+        agent_cpu = [
+            p["cpu_s"] / wall
+            for p in metrics.get("processes", [])
+            if p.get("role") == "agent" and p.get("cpu_s") is not None and wall > 0
+        ]
+        cpu = {
+            **cpu,
+            "cpu_per_agent": sum(agent_cpu) / len(agent_cpu) if agent_cpu else None,
+            "cpu_source": "whole process lifetime / command wall time",
+        }
     row.update(
         ok=ok,
         worst_agent_overrun_fraction=worst,
