@@ -27,9 +27,10 @@ checked locally: it drops an edge only while it keeps some other input.
 Measurement loss: with no measurement newer than ``measurement_timeout`` the agent
 does not run the law on old data; it holds its last output for ``measurement_hold``
 seconds, then outputs zero (SITL; a vehicle's runtime asks the autopilot for a hold
-when ``measurement_status`` says "lost"). Each transition is logged once and counted
-(``meas_hold_steps``, ``meas_zero_steps``, ``meas_lost_events``); when measurements
-come back the controller restarts clean (observers re-initialised, gains reset).
+when ``meas_status`` is "lost"). Each transition is logged once and counted
+(``meas_hold_steps``, ``meas_zero_steps``, ``meas_lost_events``). Measurements back
+within the hold: the law resumes; back after "lost": the controller restarts clean
+(observers re-initialised, gains reset).
 
 Message checks on top of the codec's and the tables' (``CheckedDecoder``): a sequence
 number ahead of the wall clock (``SeqCounter`` counts from it) is "future_seq", and
@@ -46,6 +47,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from firmware_py.agent import AgentController
+from firmware_py.consensus import _taylor_in_place as _taylor
 from firmware_py.signals import NeighbourSlot
 
 from .codec import Decoder, encode_cmd, encode_state
@@ -186,6 +188,10 @@ class AgentNode:
         self.meas_stamp = -math.inf
         self.meas_step = -1
         self._active: list[NeighbourSlot] = []
+        self._meas_raw = [0.0] * (c.n * c.m)
+        self._meas_buf = [0.0] * (c.n + 1)
+        self._meas_valid = False
+        self.meas_predicted = 0
         self._v = [0.0] * ((c.n + 2) * c.m)
         self._lost = {j: False for j in neighbours}
         self._leader_lost = False
@@ -258,18 +264,50 @@ class AgentNode:
             meas[k] = x[k]
         for a in range(self.m):
             meas[a * n] -= self.offset[a]
+        raw = self._meas_raw
+        for k in range(len(meas)):
+            raw[k] = meas[k]
+        self._meas_valid = True
         self.meas_stamp = stamp
         self.meas_step = step
 
+    def _predict_measurement(self, t: float) -> None:
+        """A step without a new measurement (late in real time): the last one, predicted.
+
+        Along the chain of integrators with the agent's own x_n' estimate nu. A
+        stale sample would otherwise freeze x while the observer's phi runs on,
+        and the jump in s_d (and in the differenced sliding variable) when the
+        sample finally comes kicks u by orders of magnitude.
+        """
+        c, n = self.controller, self.n
+        tau = t - self.meas_stamp
+        if tau > self.policy.measurement_timeout:
+            return  # lost, not late: the measurement-loss policy takes over
+        buf, raw, meas = self._meas_buf, self._meas_raw, c.meas
+        for a in range(self.m):
+            base = a * n
+            for k in range(n):
+                buf[k] = raw[base + k]
+            buf[n] = c.nu[a]
+            _taylor(buf, n + 1, tau)
+            for k in range(n):
+                meas[base + k] = buf[k]
+        self.meas_predicted += 1
+
     # -- measurement loss -----------------------------------------------------------------
     def measurement_fresh(self, t: float) -> bool:
-        """A measurement at most ``measurement_timeout`` old; a return restarts the law clean."""
+        """A measurement at most ``measurement_timeout`` old; back after "lost": a clean restart."""
         fresh = self.meas_step >= 0 and t - self.meas_stamp <= self.policy.measurement_timeout
         if fresh and self.meas_status != "ok":
-            # Observers and integrators describe the time before the gap: start over.
-            self.controller.reset()
+            if self.meas_status == "lost":
+                # After the zero output the observers and integrators describe another
+                # time: start over. A gap inside the hold just resumes.
+                self.controller.reset()
             log.warning(
-                "agent %d: measurement back at t = %.3f s: controller re-initialised", self.id, t
+                "agent %d: measurement back at t = %.3f s%s",
+                self.id,
+                t,
+                ": controller re-initialised" if self.meas_status == "lost" else "",
             )
             self.meas_status = "ok"
         return fresh
@@ -308,6 +346,8 @@ class AgentNode:
     # -- firmware -------------------------------------------------------------------------
     def sense(self, t: float, step: int) -> bytes:
         c = self.controller
+        if self.meas_stamp < t and self._meas_valid:
+            self._predict_measurement(t)
         c.sense(t)
         v = self._v if c.leader_estimate_at(t, self._v) else None
         return encode_state(self.id, self._seq_state.next(), t, step, c.state, c.nu, v)
@@ -400,6 +440,7 @@ class AgentNode:
             "numeric_faults": self.controller.numeric_faults,
             "lost_events": self.lost_events,
             "hold_steps": self.hold_steps,
+            "meas_predicted_steps": self.meas_predicted,
             "meas_lost_events": self.meas_lost_events,
             "meas_hold_steps": self.meas_hold_steps,
             "meas_zero_steps": self.meas_zero_steps,
