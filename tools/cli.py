@@ -24,10 +24,14 @@ COMMANDS = (
 )
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser; with ``only`` just that subcommand is imported (a process started as
+    ``swarm agent ...`` then does not pay for pymavlink, matplotlib or cryptography)."""
     parser = argparse.ArgumentParser(prog="swarm", description=__doc__)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMANDS:
+    # ``vehicle`` also adds the --mavlink flags to ``agent``, so the two come together.
+    names = COMMANDS if only is None else (("agent", "vehicle") if only == "agent" else (only,))
+    for name in names:
         try:
             module = importlib.import_module(f"tools.{name}")
         except ModuleNotFoundError as exc:
@@ -41,7 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     from sitl.scenario import ScenarioError
 
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    first = argv[0] if argv else None
+    parser = build_parser(first if first in COMMANDS else None)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
