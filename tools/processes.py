@@ -77,6 +77,7 @@ from sitl.scenario import Scenario
 from sitl.simulator import Trace
 
 from .fastpath import PolledInbox
+from .supervise import CmdFailsafe
 
 log = logging.getLogger("swarm.process")
 
@@ -669,6 +670,14 @@ class PlantProcess(_Part):
         self.last_cmd_step = [-1] * N
         self.diverged = False
         self.counters.update({"cmd_stale": 0, "cmd_duplicate": 0, "cmd_late_steps": 0})
+        # Realtime: the vehicle's own hold when its agent's cmds stop (tools/supervise.py).
+        self.failsafe = CmdFailsafe(
+            [sc.models[i] for i in self.ids],
+            [list(sc.controller_params(i).alpha) for i in self.ids],
+            sc.n,
+            sc.m,
+            self.dt,
+        )
         self.wall_s = 0.0
         self.publishers: dict[int, Any] = {}
 
@@ -827,6 +836,14 @@ class PlantProcess(_Part):
                 cmd_step = self._take_cmd(i, payload, k * self.dt)
                 if cmd_step is not None and cmd_step < k - 1:
                     self.counters["cmd_late_steps"] += k - 1 - cmd_step
+            for q in self.failsafe.apply(k, self.last_cmd_step, self.plant.x, self.u):
+                log.warning(
+                    "plant: no cmd from agent %d for %d steps (t = %.3f s): vehicle failsafe "
+                    "(brake to rest) until its cmds return",
+                    self.ids[q],
+                    k - self.last_cmd_step[q],
+                    k * self.dt,
+                )
             # Integrate every period since the last one (several after a late wake-up),
             # each with the latest command of each agent held.
             while self.step < k:
@@ -856,6 +873,9 @@ class PlantProcess(_Part):
         )
         out["rejected_messages"] = self.decoder.total_rejected()
         out["diverged"] = self.diverged
+        out["counters"].update(
+            {"failsafe_events": self.failsafe.events, "failsafe_steps": self.failsafe.steps}
+        )
         out["wall_s"] = self.wall_s
         out["loop"] = loop_counters(self.loop.stats) if self.loop is not None else {}
         return out
@@ -1036,6 +1056,9 @@ class AgentProcess(_Part):
         self.hears_leader = self.node.hears_leader
         # Step peeks of raw payloads (lockstep arrivals); their counts are not reported.
         self.peek = CheckedDecoder(sc.n, sc.m)  # the node's checks, so a peek never admits more
+        # Lockstep: the seq of each sender's step that counted as arrived (0: the leader), so
+        # a replay carrying the current step number does not count as the step's arrival.
+        self.peek_seq: dict[int, int] = {}
         self.cmd_check = Decoder(sc.n, sc.m)
         self.fallback_seq = SeqCounter()
         self.zero_u = [0.0] * sc.m
@@ -1172,6 +1195,10 @@ class AgentProcess(_Part):
                     if self.arrived[sender]:
                         c["resent_ignored"] += 1
                         continue
+                    if fields[0] <= self.peek_seq.get(sender, -1):
+                        node.receive_state(sender, payload, t)  # a replay: rejected there
+                        continue
+                    self.peek_seq[sender] = fields[0]
                     self.arrived[sender] = True
                     node.receive_state(sender, payload, t)
                 elif s == k - 1:
@@ -1212,6 +1239,10 @@ class AgentProcess(_Part):
                     if self.ref_ok:
                         c["resent_ignored"] += 1
                         continue
+                    if fields[0] <= self.peek_seq.get(0, -1):
+                        node.receive_ref(payload, t)  # a replay: rejected there
+                        continue
+                    self.peek_seq[0] = fields[0]
                     self.ref_ok = True
                     node.receive_ref(payload, t)
                 elif s == k - 1:

@@ -17,6 +17,7 @@ and a fresh agent cannot produce the state of a step it never sensed, so
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -104,3 +105,64 @@ class RestartPolicy:
 
     def summary(self) -> list[dict[str, Any]]:
         return [r.as_dict() for r in self.history]
+
+
+# -- the SITL vehicle's failsafe ----------------------------------------------------------------
+
+DEFAULT_CMD_TIMEOUT_S = 0.1
+
+
+class CmdFailsafe:
+    """What a SITL vehicle does when its agent's commands stop (realtime plant).
+
+    A real autopilot keeps flying when its companion computer dies (PX4's offboard-loss
+    failsafe holds position). The paper's agents have no inner loop and are open-loop
+    unstable (finite escape time), so holding the dead agent's last u would throw the
+    vehicle away before a restart is back. After ``timeout_s`` without a new command the
+    plant applies the brake the firmware's own hold uses, u = (-f - sum_{k>=1} alpha_k x_k)/g
+    per axis (rates and accelerations to zero, the position kept), until commands return.
+    """
+
+    def __init__(
+        self,
+        models: list,
+        alphas: list[list[float]],
+        n: int,
+        m: int,
+        dt: float,
+        timeout_s: float = DEFAULT_CMD_TIMEOUT_S,
+    ) -> None:
+        if not timeout_s > 0:
+            raise ValueError(f"cmd timeout must be > 0, got {timeout_s!r}")
+        self.models = models
+        self.alphas = alphas
+        self.n, self.m = n, m
+        self.timeout_steps = max(1, round(timeout_s / dt))
+        self.active = [False] * len(models)
+        self.steps = 0  # periods spent in the failsafe, all agents
+        self.events = 0
+
+    def apply(
+        self, k: int, last_cmd_step: list[int], x: list[list[float]], u: list[list[float]]
+    ) -> list[int]:
+        """Overwrite ``u[q]`` of every agent silent for the timeout; returns the newly held."""
+        started = []
+        for q, last in enumerate(last_cmd_step):
+            silent = last >= 0 and k - last > self.timeout_steps
+            if silent and not self.active[q]:
+                self.events += 1
+                started.append(q)
+            self.active[q] = silent
+            if silent:
+                self.steps += 1
+                self._brake(q, x[q], u[q])
+        return started
+
+    def _brake(self, q: int, x: list[float], u: list[float]) -> None:
+        n, model, alpha = self.n, self.models[q], self.alphas[q]
+        for a in range(self.m):
+            xa = x[a * n : (a + 1) * n]
+            brake = sum(alpha[k] * xa[k] for k in range(1, n))
+            g = model.g(xa)
+            value = (-model.f(xa) - brake) / g if g else 0.0
+            u[a] = value if math.isfinite(value) else 0.0

@@ -1,0 +1,118 @@
+"""Soak: paper case 1 in real time for minutes; memory of every process and loop overruns.
+
+Pass criteria (issue 5): resident memory of every process grows by less than 5 MB after
+the first minute, overruns <= 1% of the steps. Both runs are long, so both are slow.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+GROWTH_LIMIT_MB = 5.0
+OVERRUN_LIMIT = 0.01
+SAMPLE_S = 2.0
+
+
+def free_endpoint() -> str:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+
+
+def fifo_unavailable() -> str | None:
+    probe = (
+        "from firmware_py.realtime import try_realtime; "
+        "print(try_realtime(priority=1).get('reason', ''))"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, timeout=60
+    )
+    reason = done.stdout.strip()
+    return f"SCHED_FIFO not available ({reason})" if done.returncode or reason else None
+
+
+def soak(tmp_path: Path, duration: float, warmup: float = 60.0) -> dict:
+    """Run paper case 1 in real time for ``duration`` s; RSS of every part sampled by psutil."""
+    reason = fifo_unavailable()
+    if reason:
+        pytest.skip(reason)
+    sets = [f"sim.duration={duration}", f"sim.rms_window=[{duration - 5.0}, {duration}]"]
+    argv = [sys.executable, "-m", "tools.cli", "run", "paper_case1", "--out", str(tmp_path)]
+    argv += ["--mode", "realtime", "--listen", free_endpoint(), "--quiet"]
+    argv += [a for s in sets for a in ("--set", s)]
+    proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    rss: dict[str, list[tuple[float, float]]] = {}
+    started = None
+    try:
+        while proc.poll() is None:
+            time.sleep(SAMPLE_S)
+            try:
+                parts = json.loads((tmp_path / "processes.json").read_text())
+            except (OSError, ValueError):
+                continue
+            started = started or time.monotonic()
+            now = time.monotonic() - started
+            for p in parts:
+                name = f"{p['role']}-{p['id']}"
+                try:
+                    mb = psutil.Process(p["pid"]).memory_info().rss / 2**20
+                except psutil.Error:
+                    continue
+                rss.setdefault(name, []).append((now, mb))
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err.decode(errors="replace")
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    growth = {}
+    for name, samples in rss.items():
+        after = [mb for t, mb in samples if t >= warmup]
+        if len(after) >= 2:
+            growth[name] = max(after) - after[0]
+    overrun_share = {
+        str(i): o / metrics["steps"]
+        for i, o in zip(metrics["agents"], metrics["overruns"], strict=True)
+    }
+    plant_loop = metrics["plant"]["loop"]
+    overrun_share["plant"] = plant_loop.get("overruns", 0) / max(plant_loop.get("loop_steps", 1), 1)
+    report = {
+        "duration_s": duration,
+        "rss_growth_mb_after_warmup": growth,
+        "rss_last_mb": {n: s[-1][1] for n, s in rss.items()},
+        "overrun_share": overrun_share,
+        "worst_rms_tracking": metrics["worst_rms_tracking"],
+        "diverged": metrics["diverged"],
+    }
+    (tmp_path / "soak.json").write_text(json.dumps(report, indent=2))
+    print(json.dumps(report, indent=2), file=sys.stderr)
+    return report
+
+
+def check(report: dict) -> None:
+    assert report["rss_growth_mb_after_warmup"], "no memory samples after the first minute"
+    for name, mb in report["rss_growth_mb_after_warmup"].items():
+        assert mb < GROWTH_LIMIT_MB, (name, mb)
+    for name, share in report["overrun_share"].items():
+        assert share <= OVERRUN_LIMIT, (name, share)
+    assert report["diverged"] is False
+
+
+@pytest.mark.slow
+def test_soak_90_seconds(tmp_path: Path):
+    check(soak(tmp_path, 90.0))
+
+
+@pytest.mark.slow
+def test_soak_10_minutes(tmp_path: Path):
+    check(soak(tmp_path, 600.0))
