@@ -41,7 +41,7 @@ TOP_KEYS = {
     "formation",
 }
 SIM_KEYS = {"dt", "duration", "rms_window", "measurement"}
-BUS_KEYS = {"listen", "connect", "ns", "mode"}
+BUS_KEYS = {"listen", "connect", "ns", "mode", "state_every"}
 
 
 class ScenarioError(ValueError):

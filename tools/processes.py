@@ -83,7 +83,7 @@ log = logging.getLogger("swarm.process")
 
 MODES = ("lockstep", "realtime")
 # The scenario's [bus] table: defaults under the CLI flags of every process and of swarm run.
-BUS_KEYS = ("listen", "connect", "ns", "mode")
+BUS_KEYS = ("listen", "connect", "ns", "mode", "state_every")
 CLOCKS = ("monotonic", "realtime")
 EXIT_OK = 0
 EXIT_PEER_GONE = 3  # a part this process depends on went away (a consequence, not a cause)
@@ -126,6 +126,10 @@ class ProcessOptions:
     inbox_limit: int = 100_000
     secure: Path | None = None  # certificates from `swarm certs`: mTLS client of the hub
     stamp_window: float = STAMP_WINDOW_S  # realtime: |stamp - own clock| accepted on input
+    # realtime: agents publish their state, and the leader its reference, every N-th step.
+    # Delayed samples enter the law through the smooth leader estimates (docs/delay.md), so
+    # a few ms between samples cost little accuracy and save Zenoh's per-message CPU.
+    state_every: int = 1
 
 
 def _as_list(value: Any, name: str) -> list[str]:
@@ -202,7 +206,14 @@ def options_from_args(sc: Scenario, args: argparse.Namespace) -> ProcessOptions:
         phase_s=ProcessOptions.phase_s if getattr(args, "phase", None) is None else args.phase,
         rt_priority=args.rt_priority or None,
         secure=Path(args.secure) if getattr(args, "secure", None) else None,
+        state_every=_state_every(table.get("state_every", 1)),
     )
+
+
+def _state_every(value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 1000:
+        raise ValueError(f"bus.state_every must be an int in 1..1000, got {value!r}")
+    return value
 
 
 def add_process_args(p: argparse.ArgumentParser) -> None:
@@ -1014,7 +1025,8 @@ class LeaderProcess(_Part):
             k = k0 + k_loop
             if k >= self.steps:
                 return False
-            self.publisher.put(self._ref(k))
+            if k % self.opts.state_every == 0:
+                self.publisher.put(self._ref(k))
             self.step = k
             return k < self.steps - 1
 
@@ -1284,7 +1296,9 @@ class AgentProcess(_Part):
                 return k < self.steps - 1
             if node.meas_step < k:
                 c["meas_late_steps"] += 1  # the plant's meas of step k was not in: older one
-            self.pub_state.put(node.sense(t, k))
+            state = node.sense(t, k)
+            if k % self.opts.state_every == 0:
+                self.pub_state.put(state)
             self.pub_cmd.put(self._checked_cmd(node.act(t, k), t, k))
             self.step = k
             self._maybe_health(k)
