@@ -105,6 +105,7 @@ class AgentController:
         self._faulted = False
         self._holding = False
         self.holds = 0
+        self._t_act = math.inf  # when act()/hold() last integrated (27)
 
     def reset(self) -> None:
         """Clean state (e.g. after a restart): observers re-initialised, gains reset."""
@@ -124,6 +125,12 @@ class AgentController:
                 self._fault()
                 return
         output = self.measurement == "output"
+        # A real-time loop that skipped periods: (27) was integrated over one dt at the
+        # last act, but the plant ran for the whole interval (lockstep: exactly dt).
+        gap = t - self._t_act - self.dt
+        if gap >= 0.5 * self.dt and self.barrier and not self._fresh:
+            for a in range(m):
+                self.dobs[a].propagate(self._f[a], self._g[a], self.u[a], gap)
         for a in range(m):
             base = a * n
             xa = self._xa[a]
@@ -184,6 +191,7 @@ class AgentController:
             self.u[a] = u
             if self.barrier:
                 dob.propagate(self._f[a], self._g[a], u, dt)
+        self._t_act = t
         self._update_leader_estimate(t, slots, leader)
         self.steps += 1
         return self.u
@@ -245,6 +253,7 @@ class AgentController:
             self.u[a] = u
             if self.barrier:
                 self.dobs[a].propagate(self._f[a], self._g[a], u, dt)
+        self._t_act = t
         if not self._holding:
             self.holds += 1
         self._holding = True
