@@ -158,15 +158,16 @@ def test_a_decimating_session_drops_per_step_samples_inside_zenoh_but_keeps_heal
         pub_state = sender.publisher(keys.agent_state("swarm", 1), latest_value=False)
         pub_health = sender.publisher(keys.agent_health("swarm", 1), latest_value=False)
         warm_up(pub_health, inbox, b"probe")
-        for k in range(200):
-            pub_state.put(b"s%d" % k)
+        for k in range(200):  # at the swarm's own pace, 1 kHz (an unpaced burst can overrun
+            pub_state.put(b"s%d" % k)  # the receive path and drop a message, decimation or not)
             pub_health.put(b"h%d" % k)
+            time.sleep(0.001)
         got = take_until_payload(inbox, b"h199")  # same link: every state before it is in
         health = [p for kind, _i, p in got if kind == "health"]
         states = [p for kind, _i, p in got if kind == "state"]
         assert health == [b"h%d" % k for k in range(200)]
-        # A burst of 200 within far less than 200 x 9.5 ms: most states never reach Python.
-        assert 1 <= len(states) < 200
+        # 200 states in ~200-300 ms, one kept per 9.5 ms: most never reach Python.
+        assert 1 <= len(states) < 100
         assert states[0] == b"s0"
 
 
