@@ -327,7 +327,16 @@ class Launcher:
                 rec += ["--secure", str(self.secure)]
             self.parts.append(Part("recorder", 0, rec, self.logs / "recorder.log"))
         self.parts.append(Part("plant", 0, [*py, "plant", *plant_args], self.logs / "plant.log"))
-        self.parts.append(Part("leader", 0, [*py, "leader", *common], self.logs / "leader.log"))
+        leader_args = list(common)
+        if "--rt-priority" in leader_args:
+            # The reference is smooth and stamped: agents predict it to their own time, so
+            # the leader needs no real-time priority - and every SCHED_FIFO process counts
+            # towards the kernel's RT bandwidth limit (95 %), past which all of them stall.
+            k = leader_args.index("--rt-priority")
+            del leader_args[k : k + 2]
+        self.parts.append(
+            Part("leader", 0, [*py, "leader", *leader_args], self.logs / "leader.log")
+        )
         for i in self.sc.agent_ids:
             argv = [*py, "agent", *common, "--id", str(i), *self._fault_args()]
             self.parts.append(Part("agent", i, argv, self.logs / f"agent-{i}.log"))
