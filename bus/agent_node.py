@@ -47,7 +47,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from firmware_py.agent import AgentController
-from firmware_py.consensus import _taylor_in_place as _taylor
+from firmware_py.consensus import taylor_in_place
 from firmware_py.signals import NeighbourSlot
 
 from .codec import Decoder, encode_cmd, encode_state
@@ -201,7 +201,6 @@ class AgentNode:
         self.lost_events = 0
         self.hold_steps = 0
         self.dropped_edges_steps = 0
-        self.meas_rejected = 0
         self.meas_stale = 0
 
     # -- bus in ---------------------------------------------------------------------------
@@ -247,12 +246,10 @@ class AgentNode:
         self.meas_decoder.now = now
         fields = self.meas_decoder.parse_meas(payload, self.id)
         if fields is None:
-            self.meas_rejected += 1
             return False
         _seq, stamp, step, x = fields
         if step <= self.meas_step and stamp <= self.meas_stamp:
             self.meas_stale += 1
-            self.meas_rejected += 1
             return False
         self.set_measurement(x, stamp, step)
         return True
@@ -289,7 +286,7 @@ class AgentNode:
             for k in range(n):
                 buf[k] = raw[base + k]
             buf[n] = c.nu[a]
-            _taylor(buf, n + 1, tau)
+            taylor_in_place(buf, n + 1, tau)
             for k in range(n):
                 meas[base + k] = buf[k]
         self.meas_predicted += 1

@@ -20,8 +20,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 
-from .consensus import BarrierConsensusLaw, LinearConsensusLaw
-from .consensus import _taylor_in_place as _taylor
+from .consensus import BarrierConsensusLaw, LinearConsensusLaw, taylor_in_place
 from .disturbance_observer import DisturbanceObserver
 from .high_gain_observer import CascadedHighGainObserver, PlainHighGainObserver
 from .model import Model
@@ -225,7 +224,7 @@ class AgentController:
             for k in range(n2):
                 buf[k] = self.v[base + k]
             if tau > 0.0:
-                _taylor(buf, n2, tau)
+                taylor_in_place(buf, n2, tau)
             for k in range(n2):
                 out[base + k] = buf[k]
         return True

@@ -193,7 +193,7 @@ class ConsensusErrors:
                 # The same samples one step earlier (tau - dt >= 0 here: a sample is
                 # never used before its stamp).
                 prev = _taylor_at(xj, length, tau - dt if tau > dt else 0.0, nm1)
-                _taylor_in_place(xj, length, tau)
+                taylor_in_place(xj, length, tau)
                 for k in range(n):
                     e[k] += w * (x[k] - xj[k])
                 nu_sum += w * xj[n]
@@ -211,7 +211,7 @@ class ConsensusErrors:
             tau = now - leader.stamp
             if comp != "none" and tau > 0.0:
                 prev = _taylor_at(yl, n + 2, tau - dt if tau > dt else 0.0, nm1)
-                _taylor_in_place(yl, n + 2, tau)
+                taylor_in_place(yl, n + 2, tau)
             else:
                 hist = raw_prev.get(-1)  # the leader's entry in the raw history
                 if hist is None:
@@ -264,7 +264,7 @@ class ConsensusErrors:
                 vj[k] = sv[vb + k]
             tau = now - slot.stamp
             if tau > 0.0:
-                _taylor_in_place(vj, n2, tau)
+                taylor_in_place(vj, n2, tau)
             for k in range(n2):
                 acc[k] += w * vj[k]
             wsum += w
@@ -283,7 +283,7 @@ class ConsensusErrors:
             vj[n + 1] = self.top_rate
             tau = now - leader.stamp
             if tau > 0.0:
-                _taylor_in_place(vj, n2, tau)
+                taylor_in_place(vj, n2, tau)
             for k in range(n2):
                 acc[k] += self.b * vj[k]
             wsum += self.b
@@ -307,7 +307,7 @@ def _taylor_at(v: list[float], length: int, tau: float, k: int) -> float:
 RATE_SPAN = 0.004  # s between the leader samples differenced for y0^(n+1)
 
 
-def _taylor_in_place(v: list[float], length: int, tau: float) -> None:
+def taylor_in_place(v: list[float], length: int, tau: float) -> None:
     """v[k] <- sum_m v[k+m] tau^m / m!  (chain of integrators, top derivative held)."""
     for k in range(length - 1):
         acc = v[k]
@@ -408,7 +408,7 @@ class BarrierConsensusLaw(_ConsensusLaw):
         slots: Sequence[NeighbourSlot],
         leader: LeaderSlot,
     ) -> float:
-        n, dt = self.n, self.dt
+        n = self.n
         errors = self.errors
         e = errors.update(x, nu_own, slots, leader, now)
         alpha, beta = self._alpha, self._beta

@@ -23,8 +23,6 @@ saturation): the baseline's state estimator, which peaks.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from .linalg import discretise_foh
@@ -176,10 +174,3 @@ class PlainHighGainObserver:
             xh[i] = tmp[i]
         self._y_prev = y
         return xh
-
-
-def is_finite_list(values: list[float]) -> bool:
-    for v in values:
-        if not math.isfinite(v):
-            return False
-    return True

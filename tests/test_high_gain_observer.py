@@ -9,13 +9,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware_py.high_gain_observer import (
-    CascadedHighGainObserver,
-    PlainHighGainObserver,
-    is_finite_list,
-)
+from firmware_py.high_gain_observer import CascadedHighGainObserver, PlainHighGainObserver
 
 GAMMA, M, DT = (2.0, 1.0, 1.0), (10.0, 5.0), 1e-3  # Section 5.2
+
+
+def is_finite_list(values: list[float]) -> bool:
+    return all(math.isfinite(v) for v in values)
 
 
 def cascaded(eps: float, n: int = 3) -> CascadedHighGainObserver:

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from bus.faults import FaultPlan, cli_faults
-from sitl.scenario import Scenario, ScenarioError, load
+from sitl.scenario import Scenario, load
 
 
 def add_scenario_args(p: argparse.ArgumentParser) -> None:
@@ -133,14 +133,15 @@ def fail(msg: str, code: int = 2) -> int:
     return code
 
 
-def parse_ids(text: str) -> list[int]:
-    try:
-        ids = [int(v) for v in text.split(",") if v.strip()]
-    except ValueError as exc:
-        raise ScenarioError(
-            f"agent list {text!r} must be comma-separated ints, e.g. 1,2,3"
-        ) from exc
-    return ids
+def scenario_facts(sc: Scenario) -> dict[str, Any]:
+    """What a report needs to label a run (law, measurement, eps, where the scenario is)."""
+    return {
+        "scenario_path": str(sc.path),
+        "controller_law": sc.controller.get("law", "barrier"),
+        "compensation": sc.controller.get("compensation", "default"),
+        "measurement": sc.measurement,
+        "eps": sc.observer.get("eps") if sc.measurement == "output" else None,
+    }
 
 
 __all__: Sequence[str] = [

@@ -23,7 +23,7 @@ from sitl.metrics import compute_metrics
 from sitl.scenario import Scenario, ScenarioError, load, parse_set
 from sitl.simulator import Trace
 
-from .common import fail, fmt, write_json
+from .common import fail, fmt, scenario_facts, write_json
 
 # The paper's Tables 2 and 3 (Zhang et al., Drones 2023, 7, 197): RMS over 10 s < t <= 15 s,
 # E_y~1..4 then E_e1..4, for the proposed method and the comparison method [56].
@@ -296,10 +296,9 @@ def with_scenario_facts(metrics: Mapping[str, Any], sc: Scenario | None) -> dict
     """``metrics`` plus law, measurement and eps from the scenario where metrics lack them."""
     out = dict(metrics)
     if sc is not None:
-        out.setdefault("controller_law", sc.controller.get("law", "barrier"))
-        out.setdefault("measurement", sc.measurement)
-        if sc.measurement == "output" and "eps" in sc.observer:
-            out.setdefault("eps", sc.observer["eps"])
+        for key, value in scenario_facts(sc).items():
+            if value is not None:
+                out.setdefault(key, value)
     return out
 
 

@@ -16,6 +16,7 @@ from .common import (
     load_scenario,
     metrics_table,
     out_dir,
+    scenario_facts,
     write_json,
 )
 
@@ -47,18 +48,6 @@ def simulate(args: argparse.Namespace, quiet: bool = False) -> tuple[dict, objec
     result.metrics["overrides"] = list(args.overrides)
     result.metrics["seed"] = getattr(args, "seed", 0)
     return result.metrics, result
-
-
-def scenario_facts(sc) -> dict:
-    """What a report needs to label a run (law, measurement, eps, where the scenario is)."""
-    law = sc.controller.get("law", "barrier")
-    return {
-        "scenario_path": str(sc.path),
-        "controller_law": law,
-        "compensation": sc.controller.get("compensation", "default"),
-        "measurement": sc.measurement,
-        "eps": sc.observer.get("eps") if sc.measurement == "output" else None,
-    }
 
 
 def run(args: argparse.Namespace) -> int:
