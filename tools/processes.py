@@ -664,14 +664,16 @@ class PlantProcess(_Part):
         self.decoder = Decoder(sc.n, sc.m)
         self.seq = SeqCounter()
         n, m, steps, N = sc.n, sc.m, self.steps, len(self.ids)
+        # np.full, not np.zeros: zeros are mapped lazily and the resident memory would grow
+        # page by page through the run; the whole trace is reserved (touched) here instead.
         self.trace = Trace(
             ids=list(self.ids),
             t=np.arange(steps + 1) * self.dt,
             x=np.full((steps + 1, N, m * n), np.nan),
             x_hat=np.full((steps + 1, N, m * n), np.nan),
-            y0=np.zeros((steps + 1, m * (n + 1))),
-            u=np.zeros((steps + 1, N, m)),
-            d=np.zeros((steps + 1, N, m)),
+            y0=np.full((steps + 1, m * (n + 1)), 0.0),
+            u=np.full((steps + 1, N, m), 0.0),
+            d=np.full((steps + 1, N, m), 0.0),
             d_hat=np.full((steps + 1, N, m), np.nan),
             n=n,
             m=m,
