@@ -15,6 +15,8 @@ as floats), bools never are. The decoder checks everything against the dims
 from __future__ import annotations
 
 import math
+import threading
+from collections.abc import Callable
 from typing import Any
 
 import msgpack
@@ -61,13 +63,37 @@ _NUMERIC = frozenset((float, int))
 _hypot = math.hypot
 _isfinite = math.isfinite
 _unpackb = msgpack.unpackb
-_packb = msgpack.packb
 
 
 def _floats(values: object) -> list[float]:
-    # numpy arrays -> lists of Python floats (msgpack cannot pack numpy scalars).
+    # msgpack cannot pack numpy scalars: numpy arrays become lists of Python floats. A
+    # list that already holds only floats is packed as it is (packing never mutates it).
+    if type(values) is list:
+        for value in values:
+            if type(value) is not float:
+                return list(map(float, values))
+        return values
     tolist = getattr(values, "tolist", None)
     return list(map(float, tolist() if tolist is not None else values))
+
+
+# One reused Packer per thread: ``msgpack.packb`` builds a Packer per call (~0.3 us of a
+# ~0.9 us state encode), and a Packer's buffer must not be shared across threads. The
+# bytes are those of ``packb`` (same default options), checked in tests/test_codec.py.
+_local = threading.local()
+
+
+def _thread_pack() -> Callable[[object], bytes]:
+    pack = _local.pack = msgpack.Packer(autoreset=True).pack
+    return pack
+
+
+def _pack(msg: list) -> bytes:
+    try:
+        pack = _local.pack
+    except AttributeError:
+        pack = _thread_pack()
+    return pack(msg)
 
 
 def encode_state(
@@ -83,19 +109,22 @@ def encode_state(
     msg = [SCHEMA_VERSION, KIND_STATE, sender, seq, float(stamp), step, _floats(x), _floats(nu)]
     if v:
         msg.append(_floats(v))
-    return _packb(msg)
+    try:
+        return _local.pack(msg)
+    except AttributeError:
+        return _thread_pack()(msg)
 
 
 def encode_ref(seq: int, stamp: float, step: int, y: list[float], sender: int = LEADER_ID) -> bytes:
-    return _packb([SCHEMA_VERSION, KIND_REF, sender, seq, float(stamp), step, _floats(y)])
+    return _pack([SCHEMA_VERSION, KIND_REF, sender, seq, float(stamp), step, _floats(y)])
 
 
 def encode_meas(sender: int, seq: int, stamp: float, step: int, x: list[float]) -> bytes:
-    return _packb([SCHEMA_VERSION, KIND_MEAS, sender, seq, float(stamp), step, _floats(x)])
+    return _pack([SCHEMA_VERSION, KIND_MEAS, sender, seq, float(stamp), step, _floats(x)])
 
 
 def encode_cmd(sender: int, seq: int, stamp: float, step: int, u: list[float]) -> bytes:
-    return _packb([SCHEMA_VERSION, KIND_CMD, sender, seq, float(stamp), step, _floats(u)])
+    return _pack([SCHEMA_VERSION, KIND_CMD, sender, seq, float(stamp), step, _floats(u)])
 
 
 def encode_health(
@@ -107,7 +136,7 @@ def encode_health(
     step: int = 0,
 ) -> bytes:
     clean = {str(k): (v if type(v) is int else float(v)) for k, v in counters.items()}
-    return _packb([SCHEMA_VERSION, KIND_HEALTH, sender, seq, float(stamp), step, role, clean])
+    return _pack([SCHEMA_VERSION, KIND_HEALTH, sender, seq, float(stamp), step, role, clean])
 
 
 def encode(msg: Message) -> bytes:
@@ -236,6 +265,57 @@ class Decoder:
         self, payload: bytes, key_sender: int
     ) -> tuple[int, float, int, list[float], list[float], list[float] | None] | None:
         """As ``parse_state`` plus the optional leader estimate ``v`` (None if absent)."""
+        # Fast path: a state as ``encode_state`` writes it (float vectors) is accepted in
+        # one pass. Anything else takes the field-by-field checks, which accept it (e.g.
+        # int elements) or count why not; the fast path accepts only what they accept.
+        try:
+            arr = _unpackb(payload) if len(payload) <= MAX_PAYLOAD_BYTES else None
+        except Exception:  # untrusted bytes: the slow path counts the reason
+            arr = None
+        if type(arr) is list:
+            n_fields = len(arr)
+            if n_fields == 9:
+                version, kind, sender, seq, stamp, step, x, nu, v = arr
+                v_ok = type(v) is list and len(v) == self.len_v
+            elif n_fields == 8:
+                version, kind, sender, seq, stamp, step, x, nu = arr
+                v = None
+                v_ok = True
+            else:
+                v_ok = False
+            if (
+                v_ok
+                and type(version) is int
+                and version == SCHEMA_VERSION
+                and kind == KIND_STATE
+                and type(sender) is int
+                and sender == key_sender
+                and sender >= 1
+                and type(seq) is int
+                and seq >= 0
+                and type(step) is int
+                and step >= 0
+                and type(stamp) is float
+                and -MAX_STAMP <= stamp <= MAX_STAMP  # False for nan and inf too
+                and type(x) is list
+                and len(x) == self.len_x
+                and type(nu) is list
+                and len(nu) == self.m
+            ):
+                flat = (*x, *nu, *v) if v is not None else (*x, *nu)
+                for value in flat:
+                    if type(value) is not float:
+                        break
+                else:
+                    # The 2-norm bounds every element, and is nan/inf if any element is.
+                    if _hypot(*flat) <= MAX_ABS:
+                        self.decoded += 1
+                        return seq, stamp, step, x, nu, v
+        return self._parse_state_v_checks(payload, key_sender)
+
+    def _parse_state_v_checks(
+        self, payload: bytes, key_sender: int
+    ) -> tuple[int, float, int, list[float], list[float], list[float] | None] | None:
         arr = self._header(payload, KIND_STATE, 8, 9)
         if arr is None:
             return None
@@ -293,6 +373,12 @@ class Decoder:
         self, payload: bytes, key_sender: int = LEADER_ID
     ) -> tuple[int, float, int, list[float]] | None:
         """Validated ``(seq, stamp, step, y)`` of a leader reference, else None."""
+        fields = self._fast_vector_msg(payload, key_sender, KIND_REF, self.len_y, 0)
+        return fields if fields is not None else self._parse_ref_checks(payload, key_sender)
+
+    def _parse_ref_checks(
+        self, payload: bytes, key_sender: int
+    ) -> tuple[int, float, int, list[float]] | None:
         arr = self._header(payload, KIND_REF, 7)
         if arr is None or not self._sender_ok(arr[2], key_sender):
             return None
@@ -326,7 +412,53 @@ class Decoder:
 
     # -- plant measurement and command ----------------------------------------
 
+    def _fast_vector_msg(
+        self, payload: bytes, key_sender: int, kind: str, length: int, min_sender: int
+    ) -> tuple[int, float, int, list[float]] | None:
+        """``[version, kind, sender, seq, stamp, step, floats]`` as encoded, in one pass.
+
+        None means "not on the fast path", not "rejected": nothing is counted here.
+        """
+        try:
+            arr = _unpackb(payload) if len(payload) <= MAX_PAYLOAD_BYTES else None
+        except Exception:  # untrusted bytes: the caller's checks count the reason
+            return None
+        if type(arr) is not list or len(arr) != 7:
+            return None
+        version, kind_tag, sender, seq, stamp, step, vector = arr
+        if (
+            type(version) is int
+            and version == SCHEMA_VERSION
+            and kind_tag == kind
+            and type(sender) is int
+            and sender == key_sender
+            and sender >= min_sender
+            and type(seq) is int
+            and seq >= 0
+            and type(step) is int
+            and step >= 0
+            and type(stamp) is float
+            and -MAX_STAMP <= stamp <= MAX_STAMP  # False for nan and inf too
+            and type(vector) is list
+            and len(vector) == length
+        ):
+            for value in vector:
+                if type(value) is not float:
+                    return None
+            if _hypot(*vector) <= MAX_ABS:
+                self.decoded += 1
+                return seq, stamp, step, vector
+        return None
+
     def _agent_vector_msg(
+        self, payload: bytes, key_sender: int, kind: str, length: int
+    ) -> tuple[int, float, int, list[float]] | None:
+        fields = self._fast_vector_msg(payload, key_sender, kind, length, 1)
+        if fields is not None:
+            return fields
+        return self._agent_vector_msg_checks(payload, key_sender, kind, length)
+
+    def _agent_vector_msg_checks(
         self, payload: bytes, key_sender: int, kind: str, length: int
     ) -> tuple[int, float, int, list[float]] | None:
         arr = self._header(payload, kind, 7)

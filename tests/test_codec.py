@@ -348,3 +348,103 @@ def test_non_bytes_payloads_are_malformed_not_raised():
 
 def test_reason_dict_has_every_reason_from_the_start():
     assert set(Decoder(1).rejected) == set(REASONS)
+
+
+# -- the hot paths: same bytes as packb, fast decode path == field-by-field checks --------
+
+numbers = st.one_of(finite, st.integers(-(2**31), 2**31))
+
+
+@given(agent_ids, seqs, stamps, steps, st.lists(numbers, max_size=9), st.booleans())
+def test_encoders_write_the_bytes_of_packb(sender, seq, stamp, step, values, as_numpy):
+    vector = np.array(values, dtype=float) if as_numpy else values
+    floats = [float(v) for v in values]
+    head = [SCHEMA_VERSION]
+    # v stays a list: ``if v:`` is ambiguous for a numpy array (as before).
+    assert encode_state(sender, seq, stamp, step, vector, vector, values) == msgpack.packb(
+        [*head, "state", sender, seq, float(stamp), step, floats, floats]
+        + ([floats] * bool(values))
+    )
+    assert codec.encode_ref(seq, stamp, step, vector) == msgpack.packb(
+        [*head, "ref", 0, seq, float(stamp), step, floats]
+    )
+    assert codec.encode_meas(sender, seq, stamp, step, vector) == msgpack.packb(
+        [*head, "meas", sender, seq, float(stamp), step, floats]
+    )
+    assert codec.encode_cmd(sender, seq, stamp, step, vector) == msgpack.packb(
+        [*head, "cmd", sender, seq, float(stamp), step, floats]
+    )
+
+
+def test_encoder_reused_after_a_failed_pack_and_from_other_threads():
+    import threading
+
+    good = encode_state(2, 5, 1.5, 7, [0.5] * 3, [0.25])
+    with pytest.raises(OverflowError):
+        encode_state(2, 2**64, 1.5, 7, [0.5] * 3, [0.25])  # a seq msgpack cannot hold
+    assert encode_state(2, 5, 1.5, 7, [0.5] * 3, [0.25]) == good
+    seen: list[bytes] = []
+    workers = [
+        threading.Thread(
+            target=lambda: seen.extend(
+                encode_state(2, 5, 1.5, 7, [0.5] * 3, [0.25]) for _ in range(200)
+            )
+        )
+        for _ in range(4)
+    ]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
+    assert seen == [good] * 800
+
+
+def _near_valid(draw_value: st.SearchStrategy) -> st.SearchStrategy[list]:
+    """Valid wire arrays of every kind with some fields replaced by odd values."""
+    length_x, length_y, length_v = N * M, (N + 1) * M, (N + 2) * M
+    odd_float = st.sampled_from([math.nan, math.inf, -math.inf, 2e9, 1e9, -1e9, 0, 1, True])
+    element = st.one_of(finite, odd_float)
+    valid = st.one_of(
+        st.tuples(st.just("state"), st.just([vec(length_x), vec(M)])),
+        st.tuples(st.just("state"), st.just([vec(length_x), vec(M), vec(length_v)])),
+        st.tuples(st.just("ref"), st.just([vec(length_y)])),
+        st.tuples(st.just("meas"), st.just([vec(length_x)])),
+        st.tuples(st.just("cmd"), st.just([vec(M)])),
+    )
+
+    @st.composite
+    def build(draw: st.DrawFn) -> list:
+        kind, vectors = draw(valid)
+        sender = 0 if kind == "ref" else 2
+        arr = [1, kind, sender, draw(seqs), draw(stamps), draw(steps)]
+        arr += [draw(v) for v in vectors]
+        for _ in range(draw(st.integers(0, 3))):
+            index = draw(st.integers(0, len(arr) - 1))
+            if index >= 6 and draw(st.booleans()):  # one element of a vector
+                vector = list(arr[index])
+                vector[draw(st.integers(0, len(vector) - 1))] = draw(element)
+                arr[index] = vector
+            else:
+                arr[index] = draw(draw_value)
+        return arr
+
+    return build()
+
+
+@settings(max_examples=400)
+@given(_near_valid(st.one_of(msgpack_values, st.sampled_from([0, 1, 2, -1, 1.0, 2e10, math.nan]))))
+def test_fast_decode_path_agrees_with_the_field_checks(arr):
+    payload = msgpack.packb(arr, use_bin_type=True)
+    fast, checks = Decoder(N, M), Decoder(N, M)
+    for call, slow in [
+        (fast.parse_state_v, checks._parse_state_v_checks),
+        (lambda p, s: fast.parse_ref(p, s), checks._parse_ref_checks),
+        (fast.parse_meas, lambda p, s: checks._agent_vector_msg_checks(p, s, "meas", N * M)),
+        (fast.parse_cmd, lambda p, s: checks._agent_vector_msg_checks(p, s, "cmd", M)),
+    ]:
+        for sender in (0, 2):
+            got, want = call(payload, sender), slow(payload, sender)
+            assert got == want
+            if got is not None:  # the same objects' types, too (floats stay floats)
+                assert [type(f) for f in got] == [type(f) for f in want]
+    assert fast.rejected == checks.rejected and fast.decoded == checks.decoded
