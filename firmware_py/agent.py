@@ -13,6 +13,18 @@ A non-finite value anywhere in a step (a bad measurement, a gain at its limit)
 is caught at the step boundary: the step outputs ``u_safe``, the fault is
 counted, and the controller re-initialises from the next good measurement, so a
 NaN never reaches the plant.
+
+Rejoin (``reset()``: a restarted agent, or one whose measurement came back after
+"lost"): the vehicle is wherever the outage left it, far from the consensus
+trajectory, and the paper's law from a large error is slow (on the sliding
+surface its finite-time dynamics e^(n) = -chi(e) take ~7 s from errors of a few
+units on paper case 1). So the first act after a reset measures the agent's
+consensus error e_0 and tracks the consensus trajectory plus an offset o(t) that
+starts at e_0 / D and reaches zero with its first n derivatives after
+``rejoin_s`` (a polynomial of degree 2n). The law sees zero error from its first
+step; the offset is removed from the state it uses and publishes, as a formation
+offset is, and its n-th derivative enters the law with f.
+``docs/controller.md``, "Restart and rejoin".
 """
 
 from __future__ import annotations
@@ -28,6 +40,7 @@ from .params import ControllerParams, ObserverParams
 from .signals import LeaderSlot, NeighbourSlot
 
 MEASUREMENTS = ("full", "output")
+REJOIN_S = 2.0  # s for a reset agent's offset to the consensus trajectory to reach zero
 
 
 class AgentController:
@@ -45,6 +58,7 @@ class AgentController:
         observer: ObserverParams | None = None,
         s_d0: float | Sequence[float] = 0.0,
         u_safe: float = 0.0,
+        rejoin_s: float = REJOIN_S,
     ) -> None:
         if measurement not in MEASUREMENTS:
             raise ValueError(f"measurement must be one of {MEASUREMENTS}, got {measurement!r}")
@@ -52,6 +66,8 @@ class AgentController:
             raise ValueError('measurement = "output" needs observer parameters (gamma, M, eps)')
         if not dt > 0:
             raise ValueError(f"dt must be > 0, got {dt}")
+        if not (rejoin_s >= 0 and math.isfinite(rejoin_s)):
+            raise ValueError(f"rejoin_s must be a finite number >= 0 (0: off), got {rejoin_s}")
         n = model.n
         m = int(getattr(model, "m", 1))
         if params.n != n:
@@ -105,15 +121,39 @@ class AgentController:
         self._holding = False
         self.holds = 0
         self._t_act = math.inf  # when act()/hold() last integrated (27)
+        # Rejoin offset o(t) per axis: p(s) = sum_i coef[i] s^i, s = (t - t0) / rejoin_s.
+        self.rejoin_s = float(rejoin_s)
+        self.rejoins = 0
+        self._rejoin_armed = False
+        self._rejoin_t0 = math.nan
+        self._rejoin_end = -math.inf
+        self._rejoin_coef = [[0.0] * (2 * n + 1) for _ in range(m)]
+        self._rejoin_q = [0.0] * n
+        self._offset = [[0.0] * (n + 1) for _ in range(m)]  # o, o', ..., o^(n)
+        self._x_law = [[0.0] * n for _ in range(m)]
+        # (1 - s)^(n+1), and the series of its inverse: C(n + j, j).
+        self._one_minus_s = [math.comb(n + 1, i) * (-1.0) ** i for i in range(n + 2)]
+        self._inv_series = [float(math.comb(n + j, j)) for j in range(n)]
+        self._fact = [float(math.factorial(k)) for k in range(2 * n + 2)]
 
-    def reset(self) -> None:
-        """Clean state (e.g. after a restart): observers re-initialised, gains reset."""
+    def reset(self, rejoin: bool = True) -> None:
+        """Clean state (e.g. after a restart): observers re-initialised, gains reset.
+
+        ``rejoin``: the first act() starts the rejoin trajectory (module docstring).
+        """
         for law in self.laws:
             law.reset()
         for a in range(self.m):
             self.u[a] = 0.0
         self.v_valid = False
         self._fresh = True
+        self._rejoin_armed = rejoin and self.rejoin_s > 0.0
+        self._rejoin_end = -math.inf
+
+    @property
+    def rejoining(self) -> bool:
+        """Armed, or still tracking the consensus trajectory plus the decaying offset."""
+        return self._rejoin_armed or self._t_act < self._rejoin_end
 
     def sense(self, t: float) -> None:
         """Measurement -> observers -> ``state`` and ``nu`` (step phase 1)."""
@@ -158,6 +198,15 @@ class AgentController:
             self.nu[a] = f + g * self.u[a] + d_hat
             for k in range(n):
                 self.state[base + k] = xa[k]
+        if t < self._rejoin_end:
+            # Publish the state the law uses (as with a formation offset), so that no
+            # neighbour is pulled towards where the outage left this vehicle.
+            for a in range(m):
+                o = self._rejoin_offset(a, t)
+                base = a * n
+                for k in range(n):
+                    self.state[base + k] -= o[k]
+                self.nu[a] -= o[n]
         self._fresh = False
 
     def act(self, t: float, slots: Sequence[NeighbourSlot], leader: LeaderSlot) -> list[float]:
@@ -170,13 +219,24 @@ class AgentController:
             for law in self.laws:
                 law.reset()
             self._holding = False
+        if self._rejoin_armed:
+            self._start_rejoin(t, slots, leader)
+        shifted = t < self._rejoin_end
         dt = self.dt
         for a in range(self.m):
             dob = self.dobs[a]
+            x_law, f_law = self._xa[a], self._f[a]
+            if shifted:
+                # The law tracks consensus + o(t): it sees x - o, and o^(n) is a known input.
+                o = self._rejoin_offset(a, t)
+                x_law = self._x_law[a]
+                for k in range(self.n):
+                    x_law[k] = self._xa[a][k] - o[k]
+                f_law -= o[self.n]
             u = self.laws[a].update(
                 t,
-                self._xa[a],
-                self._f[a],
+                x_law,
+                f_law,
                 self._g[a],
                 self.d_hat[a],
                 dob.s_d,
@@ -194,6 +254,54 @@ class AgentController:
         self._update_leader_estimate(t, slots, leader)
         self.steps += 1
         return self.u
+
+    def _start_rejoin(self, t: float, slots: Sequence[NeighbourSlot], leader: LeaderSlot) -> None:
+        """o(t0) = e(t0) / D per axis, and the polynomial that takes it to zero at t0 + T.
+
+        p(s) = (1 - s)^(n+1) q(s) with deg q = n - 1 has p^(k)(1) = 0 for k = 0..n, so u
+        is continuous when the offset ends; q matches p^(k)(0) = o^(k)(t0) T^k for k < n:
+        q = [sum_k p^(k)(0) s^k / k!] (1 - s)^-(n+1), truncated to degree n - 1.
+        """
+        n, big_t, fact, inv = self.n, self.rejoin_s, self._fact, self._inv_series
+        q, bino = self._rejoin_q, self._one_minus_s
+        for a in range(self.m):
+            errors = self.laws[a].errors
+            e = errors.update(self._xa[a], self.nu[a], slots, leader, t)
+            deg = errors.deg_now
+            for j in range(n):
+                acc = 0.0
+                for k in range(j + 1):
+                    acc += (e[k] / deg) * big_t**k / fact[k] * inv[j - k]
+                q[j] = acc
+            coef = self._rejoin_coef[a]
+            for i in range(2 * n + 1):
+                acc = 0.0
+                for j in range(n):
+                    if 0 <= i - j <= n + 1:
+                        acc += q[j] * bino[i - j]
+                coef[i] = acc
+            errors.reset()  # the law starts from this step's samples, without history
+        self._rejoin_t0 = t
+        self._rejoin_end = t + big_t
+        self._rejoin_armed = False
+        self.rejoins += 1
+
+    def _rejoin_offset(self, a: int, t: float) -> list[float]:
+        """o, o', ..., o^(n) of axis ``a`` at ``t`` (the offset buffer, rewritten)."""
+        n, coef, fact = self.n, self._rejoin_coef[a], self._fact
+        out = self._offset[a]
+        s = (t - self._rejoin_t0) / self.rejoin_s
+        inv_t = 1.0 / self.rejoin_s
+        scale = 1.0
+        for k in range(n + 1):
+            acc = 0.0
+            power = 1.0
+            for i in range(k, 2 * n + 1):
+                acc += coef[i] * fact[i] / fact[i - k] * power
+                power *= s
+            out[k] = acc * scale
+            scale *= inv_t
+        return out
 
     def _update_leader_estimate(
         self, t: float, slots: Sequence[NeighbourSlot], leader: LeaderSlot
