@@ -70,6 +70,9 @@ class NeighbourTable:
         self.accepted = 0
         self.lock = threading.Lock()
         self._changed = threading.Condition(self.lock)
+        # Threads blocked in wait_for_step (under the lock): offer notifies only then,
+        # because Condition.notify_all costs ~2 us of Python even with nobody waiting.
+        self._waiting = 0
 
     @property
     def ids(self) -> list[int]:
@@ -81,7 +84,7 @@ class NeighbourTable:
 
     def offer(self, payload: bytes, key_sender: int, received_at: float) -> bool:
         """Decode a state published on ``agent/<key_sender>/state``; True if it was stored."""
-        with self._changed:
+        with self.lock:
             slot = self._by_id.get(key_sender)
             if slot is None:
                 self.rejected["not_neighbour"] += 1
@@ -104,7 +107,8 @@ class NeighbourTable:
             slot.received_at = received_at
             slot.valid = True
             self.accepted += 1
-            self._changed.notify_all()
+            if self._waiting:
+                self._changed.notify_all()
             return True
 
     def reset(self, agent_id: int) -> None:
@@ -132,7 +136,11 @@ class NeighbourTable:
     def wait_for_step(self, k: int, timeout: float) -> bool:
         """Block until ``all_at_step(k)`` or ``timeout`` seconds passed; returns which."""
         with self._changed:
-            return self._changed.wait_for(lambda: self._all_at_step(k), timeout)
+            self._waiting += 1
+            try:
+                return self._changed.wait_for(lambda: self._all_at_step(k), timeout)
+            finally:
+                self._waiting -= 1
 
     def missing_at_step(self, k: int) -> list[int]:
         """Ids of neighbours whose held step is still below k."""
@@ -175,10 +183,11 @@ class LeaderTable:
         self.accepted = 0
         self.lock = threading.Lock()
         self._changed = threading.Condition(self.lock)
+        self._waiting = 0  # as NeighbourTable._waiting
 
     def offer(self, payload: bytes, received_at: float, key_sender: int = LEADER_ID) -> bool:
         """Decode a reference published on ``leader/ref``; True if it was stored."""
-        with self._changed:
+        with self.lock:
             if key_sender != LEADER_ID:
                 self.rejected["not_neighbour"] += 1
                 return False
@@ -197,7 +206,8 @@ class LeaderTable:
             slot.received_at = received_at
             slot.valid = True
             self.accepted += 1
-            self._changed.notify_all()
+            if self._waiting:
+                self._changed.notify_all()
             return True
 
     def reset(self) -> None:
@@ -217,7 +227,11 @@ class LeaderTable:
     def wait_for_step(self, k: int, timeout: float) -> bool:
         """Block until the held reference has step >= k or ``timeout`` passed."""
         with self._changed:
-            return self._changed.wait_for(lambda: self.slot.step >= k, timeout)
+            self._waiting += 1
+            try:
+                return self._changed.wait_for(lambda: self.slot.step >= k, timeout)
+            finally:
+                self._waiting -= 1
 
     def age(self, now: float) -> float:
         with self.lock:

@@ -140,6 +140,30 @@ def test_wait_for_step_wakes_when_the_last_neighbour_arrives():
     assert result == [True]
 
 
+@pytest.mark.parametrize("kind", ["neighbours", "leader"])
+def test_offer_wakes_a_blocked_waiter_long_before_its_timeout(kind):
+    # offer notifies only while someone waits (_waiting): a waiter that is already
+    # blocked must be woken by the offer, not by its (long) timeout.
+    if kind == "neighbours":
+        table = NeighbourTable({2: 1.0}, N, M)
+        payload, offer = state(2, 1, step=1), lambda p: table.offer(p, 2, 0.0)
+    else:
+        table = LeaderTable(N, M)
+        payload = encode_ref(1, 0.0, 1, [0.0] * ((N + 1) * M))
+        offer = lambda p: table.offer(p, 0.0)  # noqa: E731
+    result: list[bool] = []
+    thread = threading.Thread(target=lambda: result.append(table.wait_for_step(1, 60.0)))
+    thread.start()
+    while True:  # the waiter holds the lock until it blocks in wait(), so this is exact
+        with table.lock:
+            if table._waiting == 1:
+                break
+    assert offer(payload)
+    thread.join(30.0)
+    assert not thread.is_alive() and result == [True]
+    assert table._waiting == 0
+
+
 def test_max_age():
     table = make_table()
     assert table.max_age(1.0) == math.inf
