@@ -1273,6 +1273,10 @@ class AgentProcess(_Part):
         loop, k0, start_ns = self.start_realtime(t0_ns, phase_ns, clock)
         node, dt, c = self.node, self.dt, self.counters
         node.set_stamp_window(self.opts.stamp_window)  # one clock: inputs stamped near now
+        if k0 > 0:
+            # Joining a running swarm (a restart): clean state, then the rejoin trajectory
+            # from wherever the vehicle is (firmware_py.agent, docs/controller.md).
+            node.controller.reset()
 
         def step(k_loop: int, _deadline: float) -> bool:
             k = k0 + k_loop
