@@ -66,7 +66,7 @@ import numpy as np
 
 from bus import keys
 from bus.agent_node import AgentNode, CheckedDecoder, StalenessPolicy
-from bus.codec import Decoder, encode_cmd, encode_health, encode_meas, encode_ref
+from bus.codec import MAX_ABS, Decoder, encode_cmd, encode_health, encode_meas, encode_ref
 from bus.faults import FaultPlan
 from bus.messages import SeqCounter
 from bus.transport import Bus, LivelinessWatcher, make_config
@@ -94,6 +94,7 @@ PARENT_ENV = "SWARM_PARENT_PID"
 _WAIT_SLICE_S = 0.1  # longest sleep between checks of the stop flag
 _PR_SET_PDEATHSIG = 1
 STAMP_WINDOW_S = 0.5  # realtime: inputs stamped further from the receiver's clock are dropped
+REF_PERIOD_S = 0.01  # realtime: the leader's reference every 10 ms (agents predict it between)
 
 
 def report_name(role: str, process_id: int) -> str:
@@ -400,22 +401,34 @@ def _clean_counters(counters: Mapping[str, Any]) -> dict[str, int | float]:
     return out
 
 
+def _bounded(states: Sequence[Sequence[float]]) -> bool:
+    """Every value finite and below DIVERGENCE_BOUND (the plant's divergence test)."""
+    for x in states:
+        # A finite 2-norm below the bound bounds every element (nan/inf if any is); only
+        # a state near the bound pays for the element-wise test. ~1 us instead of ~6 us.
+        if not math.hypot(*x) < DIVERGENCE_BOUND and not all(
+            math.isfinite(v) and abs(v) < DIVERGENCE_BOUND for v in x
+        ):
+            return False
+    return True
+
+
 def loop_counters(stats: Any) -> dict[str, int | float]:
     """The health/report view of ``LoopStats`` (None/NaN fields left out)."""
     if stats is None:
         return {}
-    d = stats.as_dict()
+    # Attributes, not ``as_dict``: its deep copy was ~45 us of every health message.
     picked = {
-        "overruns": d["overruns"],
-        "missed_periods": d["missed_periods"],
-        "loop_steps": d["steps"],
-        "loop_jitter_us_p50": d["jitter_us_p50"],
-        "loop_jitter_us_p99": d["jitter_us_p99"],
-        "loop_jitter_us_max": d["jitter_us_max"],
-        "loop_exec_us_p99": d["exec_us_p99"],
-        "loop_exec_us_max": d["exec_us_max"],
+        "overruns": stats.overruns,
+        "missed_periods": stats.missed_periods,
+        "loop_steps": stats.steps,
+        "loop_jitter_us_p50": stats.jitter_us_p50,
+        "loop_jitter_us_p99": stats.jitter_us_p99,
+        "loop_jitter_us_max": stats.jitter_us_max,
+        "loop_exec_us_p99": stats.exec_us_p99,
+        "loop_exec_us_max": stats.exec_us_max,
     }
-    return _clean_counters({k: v for k, v in picked.items() if v is not None})
+    return _clean_counters(picked)  # drops NaN (no samples yet)
 
 
 def session_config(
@@ -733,9 +746,7 @@ class PlantProcess(_Part):
             plant.step(t, self.u, self.dt)
         except (OverflowError, ValueError, ZeroDivisionError):
             self.diverged = True
-        if self.diverged or not all(
-            math.isfinite(v) and abs(v) < DIVERGENCE_BOUND for x in plant.x for v in x
-        ):
+        if self.diverged or not _bounded(plant.x):
             self.diverged = True
             tr.steps_done = k + 1
             log.warning("plant: diverged at step %d (t = %.3f s)", k, t)
@@ -1020,15 +1031,33 @@ class LeaderProcess(_Part):
                     self.publisher.put(last_payload)
                     self.counters["resends"] += 1
 
+    def ref_every(self) -> int:
+        """Realtime: publish the reference every this many steps.
+
+        Every agent that hears the leader predicts its reference to its own time from the
+        stamp (Taylor over y0..y0^(n) and the differenced y0^(n+1), firmware_py/consensus.py),
+        so over 10 ms the prediction of a smooth reference is exact to far below the
+        tracking error, and each listener decodes 10x fewer refs. With compensation "none"
+        nothing predicts it: then every ``state_every`` steps, as before.
+        """
+        every = self.opts.state_every
+        comps = {self.sc.controller_params(i).compensation for i in self.listeners}
+        if "none" in comps:
+            return every
+        return max(every, round(REF_PERIOD_S / self.dt))
+
     def run_realtime(self, bus: Bus, t0_ns: int, clock: Callable[[], int]) -> int:
         loop, k0, start_ns = self.start_realtime(t0_ns, 0, clock)
+        every = self.ref_every()
+        due = [k0]  # the next step to publish at (a late wake-up that skips it sends the next)
 
         def step(k_loop: int, _deadline: float) -> bool:
             k = k0 + k_loop
             if k >= self.steps:
                 return False
-            if k % self.opts.state_every == 0:
+            if k >= due[0]:
                 self.publisher.put(self._ref(k))
+                due[0] = (k // every + 1) * every
             self.step = k
             return k < self.steps - 1
 
@@ -1110,6 +1139,15 @@ class AgentProcess(_Part):
             return cmd
         self.counters["cmd_invalid_zeroed"] += 1
         return encode_cmd(self.id, self.fallback_seq.next(), t, k, self.zero_u)
+
+    def _realtime_cmd(self, cmd: bytes, t: float, k: int) -> bytes:
+        # ``cmd`` encodes the controller's u with our own id, seq, t and k, so only u can
+        # fail the plant's checks: a finite 2-norm <= MAX_ABS bounds every element (and is
+        # inf/nan if any is). That costs ~0.3 us instead of re-parsing the cmd (~8 us of the
+        # 1 ms step); anything else takes the full check.
+        if math.hypot(*self.node.controller.u) <= MAX_ABS:
+            return cmd
+        return self._checked_cmd(cmd, t, k)
 
     # -- lockstep --------------------------------------------------------------------------
 
@@ -1296,7 +1334,7 @@ class AgentProcess(_Part):
                 return True
             if not node.measurement_fresh(t):
                 # No state from old data; the cmd holds the last output, then zero.
-                self.pub_cmd.put(self._checked_cmd(node.act_without_measurement(t, k), t, k))
+                self.pub_cmd.put(self._realtime_cmd(node.act_without_measurement(t, k), t, k))
                 self.step = k
                 self._maybe_health(k)
                 return k < self.steps - 1
@@ -1305,7 +1343,7 @@ class AgentProcess(_Part):
             state = node.sense(t, k)
             if k % self.opts.state_every == 0:
                 self.pub_state.put(state)
-            self.pub_cmd.put(self._checked_cmd(node.act(t, k), t, k))
+            self.pub_cmd.put(self._realtime_cmd(node.act(t, k), t, k))
             self.step = k
             self._maybe_health(k)
             return k < self.steps - 1
