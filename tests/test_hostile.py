@@ -8,14 +8,8 @@ from __future__ import annotations
 
 import json
 import math
-import socket
-import subprocess
-import sys
-import threading
 import time
-from pathlib import Path
 
-import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -32,18 +26,20 @@ from bus.transport import Bus, make_config
 from sitl.models import paper_agent
 from sitl.scenario import load
 from sitl.simulator import InProcessSimulator
+from tests.helpers import (
+    WAIT,
+    assert_same_numbers,
+    free_endpoint,
+    sets,
+    skip_without_fifo,
+    swarm_run,
+    wait_done,
+    wait_for_agents,
+)
 
-REPO = Path(__file__).resolve().parents[1]
-WAIT = 120.0
 N, M = 3, 1
 KINDS = ("state", "ref", "meas")
 DEFECTS = ("nan", "inf", "huge", "length", "sender", "replay", "future")
-
-
-def free_endpoint() -> str:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
 
 
 # -- strategies ---------------------------------------------------------------------------------
@@ -188,37 +184,15 @@ TARGET_KEYS = {
 }
 
 
-def _wait_stepping(entry: str) -> None:
-    done = threading.Event()
-    seen: set[int] = set()
-
-    decoder = Decoder(N, M)
-
-    def on_health(key: str, payload: bytes) -> None:
-        parsed = keys.parse(key)
-        msg = decoder.decode_health(payload, parsed[1]) if parsed else None
-        # Past the first steps: a replay of step 0 is then an old message, not the present.
-        if msg is not None and msg.counters.get("step", 0) >= 10:
-            seen.add(msg.sender)
-            if len(seen) == 4:
-                done.set()
-
-    with Bus(make_config(connect=[entry])) as bus:
-        bus.subscribe(keys.all_agent_health(), on_health)
-        assert done.wait(WAIT), f"agents {set(range(1, 5)) - seen} never stepped"
-
-
 def test_hostile_messages_at_a_running_lockstep_agent_are_counted_and_change_nothing(tmp_path):
     entry = free_endpoint()
     overrides = ["sim.duration=2.0", "sim.rms_window=[1.0, 2.0]"]
-    argv = [sys.executable, "-m", "tools.cli", "run", "paper_case1", "--out", str(tmp_path)]
-    argv += ["--listen", entry, "--no-record", "--quiet"]
-    argv += [a for o in overrides for a in ("--set", o)]
-    proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = swarm_run(tmp_path, "--listen", entry, "--no-record", "--quiet", *sets(overrides))
     sent: dict[str, int] = dict.fromkeys(KINDS, 0)
     defects: set[str] = set()
     try:
-        _wait_stepping(entry)
+        # Past the first steps: a replay of step 0 is then an old message, not the present.
+        wait_for_agents(entry, min_step=10)
         with Bus(make_config(connect=[entry])) as bus:
             pubs = {k: [bus.publisher(key, latest_value=False) for key in v] for k, v in
                     TARGET_KEYS.items()}  # fmt: skip
@@ -238,12 +212,12 @@ def test_hostile_messages_at_a_running_lockstep_agent_are_counted_and_change_not
                     defects.add(defect)
 
             publish()
-        _, err = proc.communicate(timeout=WAIT)
+        _, err = wait_done(proc)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert proc.returncode == 0, err.decode(errors="replace")
+    assert proc.returncode == 0, err
     assert defects == set(DEFECTS)
     got = json.loads((tmp_path / "metrics.json").read_text())
     counters = got["per_agent"][str(TARGET)]
@@ -268,9 +242,7 @@ def test_hostile_messages_at_a_running_lockstep_agent_are_counted_and_change_not
         names = [f"rejected_{p}{r}" for r in by_defect[defect] for p in ("", "leader_", "meas_")]
         assert sum(counters.get(n, 0) for n in names) > 0, (defect, reasons)
     # ... and the swarm's numbers are exactly those of the in-process simulator.
-    want = InProcessSimulator(load("paper_case1", overrides)).run().metrics
-    for key in ("rms_tracking", "rms_consensus", "max_abs_u"):
-        assert got[key] == pytest.approx(want[key], rel=1e-9, abs=0.0), key
+    assert_same_numbers(got, InProcessSimulator(load("paper_case1", overrides)).run().metrics)
 
 
 # -- a numerical fault inside the running firmware ----------------------------------------------
@@ -298,29 +270,15 @@ def fragile_agent(index: int = 3) -> FragileAgent:
     return FragileAgent()
 
 
-def _fifo_unavailable() -> str | None:
-    probe = (
-        "from firmware_py.realtime import try_realtime; "
-        "print(try_realtime(priority=1).get('reason', ''))"
-    )
-    done = subprocess.run(
-        [sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, timeout=WAIT
-    )
-    reason = done.stdout.strip()
-    return f"SCHED_FIFO not available ({reason})" if done.returncode or reason else None
-
-
 def test_a_non_finite_step_in_a_running_agent_is_caught_and_the_agent_recovers(tmp_path):
-    reason = _fifo_unavailable()
-    if reason:
-        pytest.skip(reason)
+    skip_without_fifo()
     entry = free_endpoint()
-    sets = ["sim.dt=0.002", "sim.duration=5.0", "sim.rms_window=[4.0, 5.0]"]
-    sets += ['agents.3.model="tests.test_hostile:fragile_agent"']
-    argv = [sys.executable, "-m", "tools.cli", "run", "paper_case1", "--out", str(tmp_path)]
-    argv += ["--mode", "realtime", "--listen", entry, "--no-record", "--quiet"]
-    argv += [a for s in sets for a in ("--set", s)]
-    proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    overrides = ["sim.dt=0.002", "sim.duration=5.0", "sim.rms_window=[4.0, 5.0]"]
+    overrides += ['agents.3.model="tests.test_hostile:fragile_agent"']
+    proc = swarm_run(
+        tmp_path, "--mode", "realtime", "--listen", entry, "--no-record", "--quiet",
+        *sets(overrides),
+    )  # fmt: skip
     sim_t = [0.0]
     decoder = Decoder(N, M)
 
@@ -346,12 +304,12 @@ def test_a_non_finite_step_in_a_running_agent_is_caught_and_the_agent_recovers(t
                 seq = time.time_ns() // 1000
                 meas.put(encode_meas(3, seq, stamp, step, [1e7, 0.0, 0.0]))
                 time.sleep(0.3)
-        _, err = proc.communicate(timeout=WAIT)
+        _, err = wait_done(proc)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert proc.returncode == 0, err.decode(errors="replace")
+    assert proc.returncode == 0, err
     got = json.loads((tmp_path / "metrics.json").read_text())
     agent3 = got["per_agent"]["3"]
     assert agent3["numeric_faults"] >= 1  # caught at the step boundary: u_safe, counted

@@ -7,9 +7,6 @@ The default tests check mechanics and structure only; the issue 3/4 acceptance n
 from __future__ import annotations
 
 import json
-import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -18,18 +15,10 @@ import pytest
 from bus import keys
 from bus.transport import Bus, make_config
 from sitl.scenario import load
+from tests.helpers import WAIT, free_endpoint, sets, skip_without_fifo, swarm_run, wait_done
 from tools.cli import build_parser
 from tools.fastpath import RING_CAPACITY, PolledInbox, decimation_entries
 from tools.run import Launcher
-
-REPO = Path(__file__).resolve().parents[1]
-WAIT = 120.0  # upper bound on every wait; tests finish as soon as the event happens
-
-
-def free_endpoint() -> str:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
 
 
 def take_until(inbox: PolledInbox, count: int) -> list[tuple[str, int, bytes]]:
@@ -174,35 +163,21 @@ def test_a_decimating_session_drops_per_step_samples_inside_zenoh_but_keeps_heal
 # -- the swarm -----------------------------------------------------------------------------
 
 
-def _fifo_unavailable() -> str | None:
-    probe = (
-        "from firmware_py.realtime import try_realtime; "
-        "print(try_realtime(priority=1).get('reason', ''))"
-    )
-    done = subprocess.run(
-        [sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, timeout=WAIT
-    )
-    reason = done.stdout.strip()
-    return f"SCHED_FIFO not available ({reason})" if done.returncode or reason else None
-
-
 def swarm_run_realtime(
     out: Path, duration: float, *argv: str, window: tuple[float, float] | None = None
 ) -> dict:
     t0, t1 = window if window is not None else (duration / 2, duration)
     overrides = [f"sim.duration={duration}", f"sim.rms_window=[{t0}, {t1}]"]
-    cmd = [sys.executable, "-m", "tools.cli", "run", "paper_case1", "--out", str(out)]
-    cmd += ["--mode", "realtime", "--listen", free_endpoint(), "--quiet", *argv]
-    cmd += [arg for o in overrides for arg in ("--set", o)]
-    done = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=WAIT + duration)
-    assert done.returncode == 0, done.stderr
+    proc = swarm_run(
+        out, "--mode", "realtime", "--listen", free_endpoint(), "--quiet", *argv, *sets(overrides)
+    )
+    _, err = wait_done(proc, timeout=WAIT + duration)
+    assert proc.returncode == 0, err
     return json.loads((out / "metrics.json").read_text())
 
 
 def test_a_short_realtime_run_converges_with_a_decimated_recording(tmp_path):
-    reason = _fifo_unavailable()
-    if reason:
-        pytest.skip(reason)
+    skip_without_fifo()
     # dt = 2 ms (as tests/test_run.py): the same mechanics with room on 2 shared cores; the
     # 1 kHz acceptance is @slow below.
     got = swarm_run_realtime(tmp_path, 4.0, "--set", "sim.dt=0.002", window=(3.0, 4.0))
@@ -253,9 +228,7 @@ def test_the_recorder_decimates_by_default_only_in_realtime(tmp_path, argv, want
 
 @pytest.mark.slow
 def test_issue3_paper_case1_realtime_at_1khz(tmp_path):
-    reason = _fifo_unavailable()
-    if reason:
-        pytest.skip(reason)
+    skip_without_fifo()
     got = swarm_run_realtime(tmp_path, 15.0, window=(10.0, 15.0))
     assert got["diverged"] is False
     assert got["worst_rms_tracking"] <= 5e-2
@@ -266,9 +239,7 @@ def test_issue3_paper_case1_realtime_at_1khz(tmp_path):
 
 @pytest.mark.slow
 def test_issue4_paper_case1_realtime_with_5ms_latency(tmp_path):
-    reason = _fifo_unavailable()
-    if reason:
-        pytest.skip(reason)
+    skip_without_fifo()
     got = swarm_run_realtime(tmp_path, 15.0, "--latency", "5ms", window=(10.0, 15.0))
     assert got["diverged"] is False
     assert got["worst_rms_tracking"] <= 2e-3

@@ -12,7 +12,6 @@ import json
 import math
 import os
 import random
-import socket
 import subprocess
 import sys
 import threading
@@ -29,6 +28,7 @@ if str(REPO) not in sys.path:  # when run as the publisher script
 
 from bus import keys  # noqa: E402
 from bus.codec import encode_cmd, encode_health, encode_meas, encode_ref, encode_state  # noqa: E402
+from tests.helpers import WAIT, free_endpoint, swarm, wait_until  # noqa: E402
 from tools.record import (  # noqa: E402
     LIVELINESS_TOPIC,
     REJECTED_TOPIC,
@@ -39,24 +39,8 @@ from tools.record import (  # noqa: E402
     read_recording,
 )
 
-WAIT = 30.0  # upper bound on every wait; tests go on as soon as the event happens
 NS = "rectest"
 N_DIM, M_DIM = 3, 1
-
-
-def free_endpoint() -> str:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
-
-
-def wait_until(predicate, timeout: float = WAIT) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
 
 
 # -- what the publisher process sends ------------------------------------------------------
@@ -293,27 +277,7 @@ def test_swarm_record_stops_when_the_plant_leaves_and_reads_back_as_a_trace(tmp_
     trace.save(str(trace_dir / "trace.npz"))
     endpoint = free_endpoint()
     out = tmp_path / "rec"
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    recorder = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "tools.cli",
-            "record",
-            "paper_case1",
-            "--out",
-            str(out),
-            "--listen",
-            endpoint,
-            "--ns",
-            NS,
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=REPO,
-        env=env,
-    )
+    recorder = swarm("record", "paper_case1", "--out", str(out), "--listen", endpoint, "--ns", NS)
     try:
         pub = spawn_publisher(
             endpoint,
@@ -348,15 +312,7 @@ def test_swarm_record_flushes_a_valid_file_on_sigterm(tmp_path):
     import signal
 
     out = tmp_path / "rec"
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    recorder = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "record", "paper_case1", "--out", str(out), "--ns", NS],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=REPO,
-        env=env,
-    )
+    recorder = swarm("record", "paper_case1", "--out", str(out), "--ns", NS)
     try:
         # The file exists once the recorder runs (its signal handlers are installed first).
         assert wait_until(lambda: (out / "run.mcap").exists()), recorder.stderr

@@ -7,12 +7,8 @@ import math
 import os
 import signal
 import socket
-import subprocess
-import sys
 import threading
-from pathlib import Path
 
-import psutil
 import pytest
 
 from bus import keys
@@ -21,75 +17,21 @@ from bus.faults import FaultPlan, cli_faults
 from bus.transport import Bus, make_config
 from sitl.scenario import load
 from sitl.simulator import InProcessSimulator
+from tests.helpers import (
+    WAIT,
+    assert_all_gone,
+    assert_same_numbers,
+    free_endpoint,
+    pid_of,
+    processes,
+    sets,
+    short,
+    skip_without_fifo,
+    swarm_run,
+    wait_done,
+    wait_for_agents,
+)
 from tools.run import DEFAULT_LISTEN, split_endpoint
-
-REPO = Path(__file__).resolve().parents[1]
-WAIT = 120.0  # upper bound on every wait; tests finish as soon as the event happens
-
-
-def free_endpoint() -> str:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
-
-
-def short(duration: float) -> list[str]:
-    return [f"sim.duration={duration}", f"sim.rms_window=[{duration / 2}, {duration}]"]
-
-
-def sets(overrides: list[str]) -> list[str]:
-    return [arg for o in overrides for arg in ("--set", o)]
-
-
-def swarm_run(out: Path, *argv: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "run", "paper_case1", "--out", str(out), *argv],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-
-
-def wait_done(proc: subprocess.Popen, timeout: float = WAIT) -> tuple[str, str]:
-    try:
-        return proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-
-
-def assert_same_numbers(got: dict, want: dict) -> None:
-    for key in ("rms_tracking", "rms_consensus", "max_abs_u"):
-        for a, b in zip(got[key], want[key], strict=True):
-            assert a == pytest.approx(b, rel=1e-9, abs=0.0), key
-
-
-def assert_all_gone(pids: list[int]) -> None:
-    for pid in pids:
-        try:
-            status = psutil.Process(pid).status()
-        except psutil.NoSuchProcess:
-            continue
-        assert status == psutil.STATUS_ZOMBIE, f"pid {pid} still alive ({status})"
-
-
-def wait_for_health(entry: str, ids: list[int]) -> None:
-    """Block until every agent in ``ids`` has published a health message (it is stepping)."""
-    seen: set[int] = set()
-    done = threading.Event()
-
-    def on_health(key: str, _payload: bytes) -> None:
-        parsed = keys.parse(key)
-        if parsed is not None:
-            seen.add(parsed[1])
-            if seen >= set(ids):
-                done.set()
-
-    with Bus(make_config(connect=[entry])) as bus:
-        bus.subscribe(keys.all_agent_health(), on_health)
-        assert done.wait(WAIT), f"no health from agents {set(ids) - seen}"
 
 
 def test_split_endpoint_and_default():
@@ -117,7 +59,7 @@ def test_lockstep_run_with_link_faults_equals_the_in_process_simulator(tmp_path)
     # Faults really happened, on every agent's incoming links.
     for i in ("1", "2", "3", "4"):
         assert sum(link["dropped"] for link in got["faults"][i].values()) > 0
-    procs = json.loads((tmp_path / "processes.json").read_text())
+    procs = processes(tmp_path)
     roles = sorted((p["role"], p["id"]) for p in procs)
     expected = [("agent", 1), ("agent", 2), ("agent", 3), ("agent", 4), ("leader", 0), ("plant", 0)]
     assert [r for r in roles if r[0] != "recorder"] == expected
@@ -141,24 +83,8 @@ def test_full_paper_case1_lockstep_equals_swarm_sim(tmp_path):
     assert_same_numbers(got, want)
 
 
-def _fifo_unavailable() -> str | None:
-    probe = (
-        "from firmware_py.realtime import try_realtime; "
-        "print(try_realtime(priority=1).get('reason', ''))"
-    )
-    done = subprocess.run(
-        [sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, timeout=WAIT
-    )
-    reason = done.stdout.strip()
-    return f"SCHED_FIFO not available ({reason})" if done.returncode or reason else None
-
-
 def test_realtime_swarm_converges(tmp_path):
-    # Six 1 kHz-class Python processes share 2 cores: without SCHED_FIFO the OS's time
-    # slicing delays commands by whole milliseconds and the test would measure the machine.
-    reason = _fifo_unavailable()
-    if reason:
-        pytest.skip(reason)
+    skip_without_fifo()
     # dt = 2 ms keeps the 6 processes inside 2 cores with room; the mechanics are those of 1 kHz.
     overrides = ["sim.dt=0.002", "sim.duration=4.0", "sim.rms_window=[3.0, 4.0]"]
     proc = swarm_run(
@@ -187,9 +113,9 @@ def test_a_killed_agent_stops_the_run_naming_it_and_leaves_no_process(tmp_path):
     entry = free_endpoint()
     proc = swarm_run(tmp_path, "--listen", entry, "--no-record", *sets(short(30.0)), "--quiet")
     try:
-        wait_for_health(entry, [1, 2, 3, 4])
-        procs = json.loads((tmp_path / "processes.json").read_text())
-        agent3 = next(p["pid"] for p in procs if p["role"] == "agent" and p["id"] == 3)
+        wait_for_agents(entry)
+        procs = processes(tmp_path)
+        agent3 = pid_of(tmp_path, "agent", 3)
         os.kill(agent3, signal.SIGKILL)
         _, err = wait_done(proc)
     finally:
@@ -205,8 +131,8 @@ def test_ctrl_c_stops_every_part(tmp_path):
     entry = free_endpoint()
     proc = swarm_run(tmp_path, "--listen", entry, "--no-record", *sets(short(30.0)), "--quiet")
     try:
-        wait_for_health(entry, [1, 2, 3, 4])
-        procs = json.loads((tmp_path / "processes.json").read_text())
+        wait_for_agents(entry)
+        procs = processes(tmp_path)
         proc.send_signal(signal.SIGINT)
         _, err = wait_done(proc)
     finally:

@@ -7,8 +7,6 @@ the first minute, overruns <= 1% of the steps. Both runs are long, so both are s
 from __future__ import annotations
 
 import json
-import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -16,47 +14,27 @@ from pathlib import Path
 import psutil
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+from tests.helpers import free_endpoint, processes, sets, skip_without_fifo, swarm_run, wait_done
+
 GROWTH_LIMIT_MB = 5.0
 OVERRUN_LIMIT = 0.01
 SAMPLE_S = 2.0
 
 
-def free_endpoint() -> str:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
-
-
-def fifo_unavailable() -> str | None:
-    probe = (
-        "from firmware_py.realtime import try_realtime; "
-        "print(try_realtime(priority=1).get('reason', ''))"
-    )
-    done = subprocess.run(
-        [sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, timeout=60
-    )
-    reason = done.stdout.strip()
-    return f"SCHED_FIFO not available ({reason})" if done.returncode or reason else None
-
-
 def soak(tmp_path: Path, duration: float, warmup: float = 60.0) -> dict:
     """Run paper case 1 in real time for ``duration`` s; RSS of every part sampled by psutil."""
-    reason = fifo_unavailable()
-    if reason:
-        pytest.skip(reason)
-    sets = [f"sim.duration={duration}", f"sim.rms_window=[{duration - 5.0}, {duration}]"]
-    argv = [sys.executable, "-m", "tools.cli", "run", "paper_case1", "--out", str(tmp_path)]
-    argv += ["--mode", "realtime", "--listen", free_endpoint(), "--quiet"]
-    argv += [a for s in sets for a in ("--set", s)]
-    proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    skip_without_fifo()
+    overrides = [f"sim.duration={duration}", f"sim.rms_window=[{duration - 5.0}, {duration}]"]
+    proc = swarm_run(
+        tmp_path, "--mode", "realtime", "--listen", free_endpoint(), "--quiet", *sets(overrides)
+    )
     rss: dict[str, list[tuple[float, float]]] = {}
     started = None
     try:
         while proc.poll() is None:
             time.sleep(SAMPLE_S)
             try:
-                parts = json.loads((tmp_path / "processes.json").read_text())
+                parts = processes(tmp_path)
             except (OSError, ValueError):
                 continue
             started = started or time.monotonic()
@@ -68,12 +46,12 @@ def soak(tmp_path: Path, duration: float, warmup: float = 60.0) -> dict:
                 except psutil.Error:
                     continue
                 rss.setdefault(name, []).append((now, mb))
-        _, err = proc.communicate(timeout=120)
+        _, err = wait_done(proc)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert proc.returncode == 0, err.decode(errors="replace")
+    assert proc.returncode == 0, err
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     growth = {}
     for name, samples in rss.items():
