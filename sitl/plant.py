@@ -41,63 +41,50 @@ class Plant:
             self.x.append([float(v) for v in x])
             self._axes.append(m)
         self.d_last = [[0.0] * m for m in self._axes]
-        nmax = max(m.n for m in self.models)
-        self._k = [[0.0] * nmax for _ in range(4)]
-        self._xa = [0.0] * nmax
-        self._tmp = [0.0] * nmax
+        # Per order n: the RK4 stage states (length n, as the models expect), shared.
+        stages = {model.n: tuple([0.0] * model.n for _ in range(4)) for model in self.models}
+        # Everything a step looks up, resolved once per agent.
+        self._agents = [
+            (model.f, model.g, model.d, m, model.n, *stages[model.n])
+            for model, m in zip(self.models, self._axes, strict=True)
+        ]
 
     def step(self, t: float, u: Sequence[Sequence[float]], dt: float) -> None:
-        """Advance every agent from t to t + dt with u[i][axis] held."""
-        for i, model in enumerate(self.models):
-            n = model.n
-            x = self.x[i]
-            m = self._axes[i]
-            for a in range(m):
-                self.d_last[i][a] = self._rk4_axis(model, m, x, a * n, n, t, u[i][a], dt, a)
-
-    def _rk4_axis(
-        self,
-        model: Model,
-        m: int,
-        x: list[float],
-        base: int,
-        n: int,
-        t: float,
-        u: float,
-        dt: float,
-        axis: int,
-    ) -> float:
-        k1, k2, k3, k4 = self._k
-        xa, tmp = self._xa, self._tmp
-        if len(xa) != n:  # agents of different orders share the buffers
-            xa, tmp = xa[:n], tmp[:n]
-        for k in range(n):
-            xa[k] = x[base + k]
-        f, g, dist = model.f, model.g, model.d
+        """Advance every agent from t to t + dt with u[i][axis] held (RK4 on (1))."""
         half = 0.5 * dt
-        # Stage 1..4 of RK4, written out: (1) is a chain of integrators.
-        d1 = dist(xa, t) if m == 1 else dist(xa, t, axis)
-        for k in range(n - 1):
-            k1[k] = xa[k + 1]
-        k1[n - 1] = f(xa) + g(xa) * u + d1
-        for k in range(n):
-            tmp[k] = xa[k] + half * k1[k]
         th = t + half
-        for k in range(n - 1):
-            k2[k] = tmp[k + 1]
-        k2[n - 1] = f(tmp) + g(tmp) * u + (dist(tmp, th) if m == 1 else dist(tmp, th, axis))
-        for k in range(n):
-            tmp[k] = xa[k] + half * k2[k]
-        for k in range(n - 1):
-            k3[k] = tmp[k + 1]
-        k3[n - 1] = f(tmp) + g(tmp) * u + (dist(tmp, th) if m == 1 else dist(tmp, th, axis))
-        for k in range(n):
-            tmp[k] = xa[k] + dt * k3[k]
         t1 = t + dt
-        for k in range(n - 1):
-            k4[k] = tmp[k + 1]
-        k4[n - 1] = f(tmp) + g(tmp) * u + (dist(tmp, t1) if m == 1 else dist(tmp, t1, axis))
         sixth = dt / 6.0
-        for k in range(n):
-            x[base + k] = xa[k] + sixth * (k1[k] + 2.0 * k2[k] + 2.0 * k3[k] + k4[k])
-        return d1
+        xs, d_last = self.x, self.d_last
+        for i, (f, g, dist, m, n, xa, s2, s3, s4) in enumerate(self._agents):
+            x = xs[i]
+            ui = u[i]
+            nm1 = n - 1
+            for a in range(m):
+                base = a * n
+                ua = ui[a]
+                for k in range(n):
+                    xa[k] = x[base + k]
+                # (1) is a chain of integrators: every stage's derivative is the stage
+                # state shifted by one, plus the top row f + g u + d. So the stage states
+                # s2..s4 hold all of k1..k4 but their tops (same operations as stored k's).
+                d1 = dist(xa, t) if m == 1 else dist(xa, t, a)
+                k1 = f(xa) + g(xa) * ua + d1
+                for k in range(nm1):
+                    s2[k] = xa[k] + half * xa[k + 1]
+                s2[nm1] = xa[nm1] + half * k1
+                k2 = f(s2) + g(s2) * ua + (dist(s2, th) if m == 1 else dist(s2, th, a))
+                for k in range(nm1):
+                    s3[k] = xa[k] + half * s2[k + 1]
+                s3[nm1] = xa[nm1] + half * k2
+                k3 = f(s3) + g(s3) * ua + (dist(s3, th) if m == 1 else dist(s3, th, a))
+                for k in range(nm1):
+                    s4[k] = xa[k] + dt * s3[k + 1]
+                s4[nm1] = xa[nm1] + dt * k3
+                k4 = f(s4) + g(s4) * ua + (dist(s4, t1) if m == 1 else dist(s4, t1, a))
+                for k in range(nm1):
+                    x[base + k] = xa[k] + sixth * (
+                        xa[k + 1] + 2.0 * s2[k + 1] + 2.0 * s3[k + 1] + s4[k + 1]
+                    )
+                x[base + nm1] = xa[nm1] + sixth * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+                d_last[i][a] = d1

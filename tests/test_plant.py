@@ -133,3 +133,46 @@ def test_initial_state_length_is_checked():
         Plant([double_integrator(m=2)], [[0.0, 0.0]])
     with pytest.raises(ValueError):
         Plant([paper_agent(1), paper_agent(2)], [[0.0, 0.0, 0.0]])
+
+
+def _textbook_rk4(model, x: list[float], t: float, u: list[float], dt: float) -> list[float]:
+    """RK4 with full derivative vectors, in the plain-Python operation order of (1):
+    x + h k per element and x + dt/6 (k1 + 2 k2 + 2 k3 + k4), so results are bit-exact."""
+    n, m = model.n, getattr(model, "m", 1)
+    out = []
+    for a in range(m):
+        xa = x[a * n : (a + 1) * n]
+
+        def rhs(tt: float, s: list[float], a: int = a) -> list[float]:
+            d = model.d(s, tt) if m == 1 else model.d(s, tt, a)
+            return s[1:] + [model.f(s) + model.g(s) * u[a] + d]
+
+        half = 0.5 * dt
+        k1 = rhs(t, xa)
+        k2 = rhs(t + half, [xk + half * kk for xk, kk in zip(xa, k1, strict=True)])
+        k3 = rhs(t + half, [xk + half * kk for xk, kk in zip(xa, k2, strict=True)])
+        k4 = rhs(t + dt, [xk + dt * kk for xk, kk in zip(xa, k3, strict=True)])
+        sixth = dt / 6.0
+        out += [xa[k] + sixth * (k1[k] + 2.0 * k2[k] + 2.0 * k3[k] + k4[k]) for k in range(n)]
+    return out
+
+
+def test_step_is_bit_identical_to_textbook_rk4_for_mixed_orders_and_axes():
+    # Agents of different orders and axis counts share the stage buffers by order.
+    rng = np.random.default_rng(7)
+    models = [paper_agent(1), double_integrator(m=2, amplitude=0.3), paper_agent(2)]
+    models += [paper_agent(3), paper_agent(4), LinearAxis()]
+    x0 = [list(rng.normal(0.0, 0.5, size=mo.n * getattr(mo, "m", 1))) for mo in models]
+    plant = Plant(models, x0)
+    want = [list(map(float, x)) for x in x0]
+    t, dt = 0.25, 1e-3
+    for _ in range(50):
+        u = [list(rng.normal(0.0, 1.0, size=getattr(mo, "m", 1))) for mo in models]
+        before = want
+        want = [_textbook_rk4(mo, x, t, ui, dt) for mo, x, ui in zip(models, want, u, strict=True)]
+        plant.step(t, u, dt)
+        assert plant.x == want  # exact, not approx
+        # d_last: the true disturbance at the start of the step, per axis.
+        assert plant.d_last[0] == [models[0].d(before[0], t)]
+        assert plant.d_last[1] == [models[1].d(before[1][2 * a : 2 * a + 2], t, a) for a in (0, 1)]
+        t += dt
