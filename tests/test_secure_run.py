@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -19,13 +17,21 @@ from bus.messages import SeqCounter
 from bus.security import apply_entries, link_identities, process_name, secure_config_entries
 from sitl.scenario import load
 from sitl.simulator import InProcessSimulator
+from tests.helpers import (
+    AGENTS,
+    WAIT,
+    assert_same_numbers,
+    free_endpoint,
+    sets,
+    short,
+    swarm,
+    wait_done,
+)
 from tools.certs import make_certs
 from tools.cli import build_parser
+from tools.record import iter_recording
 from tools.run import Launcher
 
-REPO = Path(__file__).resolve().parents[1]
-AGENTS = [1, 2, 3, 4]
-WAIT = 120.0  # upper bound on every wait; tests go on as soon as the event happens
 REFUSED_CONNECT_MS = 1500
 FORGED = 12345.0  # a value no honest message of paper case 1 carries
 
@@ -42,35 +48,6 @@ def other_ca(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("other-ca")
     make_certs(out, [3])  # an "agent-3" from a CA the swarm does not trust
     return out
-
-
-def free_tls_endpoint() -> str:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tls/127.0.0.1:{sock.getsockname()[1]}"
-
-
-def short(duration: float) -> list[str]:
-    return [f"sim.duration={duration}", f"sim.rms_window=[{duration / 2}, {duration}]"]
-
-
-def swarm(*argv: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", *argv],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-
-
-def wait_done(proc: subprocess.Popen, timeout: float = WAIT) -> tuple[str, str]:
-    try:
-        return proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
 
 
 def client_config(certs: Path, role: str, agent_id: int | None, endpoint: str) -> zenoh.Config:
@@ -145,12 +122,11 @@ def forge(intruder: zenoh.Session, stop: threading.Event, sent: list[int]) -> No
 def test_secure_swarm_refuses_outsiders_and_holds_agent3_to_its_keys(
     tmp_path: Path, certs: Path, other_ca: Path
 ):
-    endpoint = free_tls_endpoint()
+    endpoint = free_endpoint("tls")
     overrides = short(1.0)
-    sets = [a for o in overrides for a in ("--set", o)]
     proc = swarm(
         "run", "paper_case1", "--out", str(tmp_path), "--secure", str(certs), "--listen",
-        endpoint, "--no-record", "--quiet", *sets,
+        endpoint, "--no-record", "--quiet", *sets(overrides),
     )  # fmt: skip
     stop = threading.Event()
     sent = [0]
@@ -211,9 +187,59 @@ def test_secure_swarm_refuses_outsiders_and_holds_agent3_to_its_keys(
     # Nothing forged reached an agent (not even to be rejected), and the numbers are exactly
     # those of the in-process simulator.
     assert got["rejected_messages"] == [0, 0, 0, 0]
-    want = InProcessSimulator(load("paper_case1", overrides)).run().metrics
-    for key in ("rms_tracking", "rms_consensus", "max_abs_u"):
-        assert got[key] == pytest.approx(want[key], rel=1e-9, abs=0.0), key
+    assert_same_numbers(got, InProcessSimulator(load("paper_case1", overrides)).run().metrics)
+
+
+def test_secure_run_records_every_agent_and_a_recorder_certificate_puts_nothing(
+    tmp_path: Path, certs: Path
+):
+    endpoint = free_endpoint("tls")
+    overrides = short(1.0)
+    proc = swarm(
+        "run", "paper_case1", "--out", str(tmp_path), "--secure", str(certs), "--listen",
+        endpoint, "--quiet", *sets(overrides),
+    )  # fmt: skip
+    stop = threading.Event()
+    sent = [0]
+    try:
+        # A second holder of the recorder's certificate tries to speak for agent 2 and the
+        # leader: the hub lets a recorder read everything and put nothing.
+        rogue = open_when_up(lambda: client_config(certs, "recorder", None, endpoint), proc)
+        with rogue:
+            assert link_identities(rogue) == ["router"]
+            forger = threading.Thread(target=forge, args=(rogue, stop, sent), daemon=True)
+            forger.start()
+            _, err = wait_done(proc)
+            stop.set()
+            forger.join(WAIT)
+    finally:
+        stop.set()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert "not recording" not in err
+    assert sent[0] > 0
+    got = json.loads((tmp_path / "metrics.json").read_text())
+    assert got["secure"] is True and got["recorded"] is True
+    assert any(p["role"] == "recorder" and p["exit_code"] == 0 for p in got["processes"])
+    record = json.loads((tmp_path / "record.json").read_text())
+    assert record["secure"] is True and record["rejected"] == 0
+    states: dict[str, list[dict]] = {}
+    for topic, _log_time, msg in iter_recording(tmp_path / "run.mcap"):
+        if topic.endswith("/state"):
+            states.setdefault(topic, []).append(msg)
+    # Every agent's state channel, the run's steps (decimate 1), none forged. Not every
+    # step: on loaded cores the hub drops an odd sample on its link to the recorder (0-6 of
+    # 1000 per agent measured; lockstep agents re-send what they miss, the recorder cannot).
+    assert sorted(states) == [f"swarm/agent/{i}/state" for i in AGENTS]
+    for topic, msgs in states.items():
+        missing = set(range(got["steps"])) - {m["step"] for m in msgs}
+        assert len(missing) < 0.1 * got["steps"], (topic, sorted(missing)[:10])
+    assert all(FORGED not in m["x"] for msgs in states.values() for m in msgs)
+    # Nothing the rogue put reached an agent, and the numbers are the in-process ones.
+    assert got["rejected_messages"] == [0, 0, 0, 0]
+    assert_same_numbers(got, InProcessSimulator(load("paper_case1", overrides)).run().metrics)
 
 
 def test_secure_run_needs_a_tls_endpoint(tmp_path: Path, certs: Path):
@@ -232,7 +258,7 @@ def test_a_part_without_its_certificate_exits_naming_the_file(tmp_path: Path, ce
     (partial / "ca.pem").write_bytes((certs / "ca.pem").read_bytes())
     proc = swarm(
         "agent", "paper_case1", "--id", "3", "--secure", str(partial), "--connect",
-        free_tls_endpoint(),
+        free_endpoint("tls"),
     )  # fmt: skip
     _, err = wait_done(proc)
     assert proc.returncode == 2

@@ -707,7 +707,34 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "dropped inside Zenoh before Python sees it; health and liveliness all kept "
         "(default 1: everything; swarm run uses 10 in realtime)",
     )
+    p.add_argument(
+        "--secure",
+        default=None,
+        metavar="DIR",
+        help="mutual TLS with the certificates in DIR (`swarm certs DIR`): connect to the hub "
+        "(--connect tls/HOST:PORT) as a client with the recorder's certificate, which may "
+        "read the whole namespace and publish nothing",
+    )
     p.set_defaults(func=run)
+
+
+def session_config(
+    args: argparse.Namespace, ns: str, agent_ids: list[int], extra: dict[str, object]
+) -> Any:
+    """The recorder's Zenoh config: a peer, or (``--secure``) an mTLS client of the hub."""
+    if args.secure is None:
+        return make_config(listen=args.listen, connect=args.connect, extra=extra)
+    if args.listen:
+        # A client that accepted links would be a path around the hub's rules.
+        raise ValueError("--secure: the recorder connects to the hub only; drop --listen")
+    if not args.connect:
+        raise ValueError("--secure needs --connect tls/HOST:PORT (the hub)")
+    from bus.security import process_name, secure_config_entries
+
+    entries = secure_config_entries(
+        Path(args.secure), process_name("recorder"), ns, "recorder", None, agent_ids
+    )
+    return make_config(mode="client", connect=args.connect, extra={**entries, **extra})
 
 
 def run(args: argparse.Namespace) -> int:
@@ -727,13 +754,18 @@ def run(args: argparse.Namespace) -> int:
 
     if args.decimate < 1:
         raise ValueError(f"--decimate {args.decimate}: must be an int >= 1")
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     meta = {"scenario": sc.name, "scenario_path": sc.path, "overrides": list(args.overrides)}
     # Realtime: the recorder must not compete with the loops for CPU (tools/fastpath.py).
     decimation = decimation_entries(ns, sc.agent_ids, sc.dt, args.decimate)
     meta["decimate"] = args.decimate
+    meta["secure"] = args.secure is not None
     try:
-        config = make_config(listen=args.listen, connect=args.connect, extra=decimation)
+        config = session_config(args, ns, list(sc.agent_ids), decimation)
+    except FileNotFoundError as exc:  # a certificate: say which, as the other parts do
+        print(f"swarm record: error: {exc}", file=sys.stderr)
+        return 2
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
         with Bus(config, ns=ns) as bus:
             with Recorder(bus, folder / RECORDING_NAME, ns, sc.n, sc.m, metadata=meta) as rec:
                 bus.declare_liveliness("recorder", 0)

@@ -550,12 +550,6 @@ class Launcher:
                 "swarm run: warning: no `swarm record` (tools/record.py): not recording",
                 file=sys.stderr,
             )
-        if self.recorder and self.secure is not None and not _accepts_flag("record", "--secure"):
-            self.recorder = False
-            print(
-                "swarm run: warning: `swarm record` has no --secure: not recording",
-                file=sys.stderr,
-            )
         with self.stop, self.open_bus() as bus:
             bus.subscribe(keys.all_agent_health(self.ns), self.on_health)
             watcher = bus.watch_liveliness()
@@ -811,17 +805,6 @@ def _try_fifo(priority: int) -> None:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except (OSError, AttributeError):
         pass
-
-
-def _accepts_flag(command: str, flag: str) -> bool:
-    """Whether ``swarm COMMAND`` takes ``flag`` (a part built by someone else may lag behind)."""
-    parser = argparse.ArgumentParser()
-    sub = parser.add_subparsers()
-    try:
-        importlib.import_module(f"tools.{command}").add_parser(sub)
-    except Exception:  # a broken subcommand cannot take the flag
-        return False
-    return any(flag in action.option_strings for p in sub.choices.values() for action in p._actions)
 
 
 def _signal_group(pid: int, sig: int) -> None:
