@@ -28,7 +28,7 @@ if str(REPO) not in sys.path:  # when run as the publisher script
 
 from bus import keys  # noqa: E402
 from bus.codec import encode_cmd, encode_health, encode_meas, encode_ref, encode_state  # noqa: E402
-from tests.helpers import WAIT, free_endpoint, swarm, wait_until  # noqa: E402
+from tests.helpers import WAIT, free_endpoint, swarm, wait_done, wait_until  # noqa: E402
 from tools.record import (  # noqa: E402
     LIVELINESS_TOPIC,
     REJECTED_TOPIC,
@@ -324,6 +324,18 @@ def test_swarm_record_flushes_a_valid_file_on_sigterm(tmp_path):
     assert json.loads((out / "record.json").read_text())["stopped_by"] == "SIGTERM"
     summary, _, metadata = read_mcap(out / "run.mcap")  # has its summary: finished cleanly
     assert summary is not None and json.loads(metadata["swarm.recording"]["overrides"]) == []
+
+
+def test_swarm_record_secure_is_a_client_of_the_hub_with_its_own_certificate(tmp_path):
+    no_certs = tmp_path / "certs"
+    no_certs.mkdir()
+    (no_certs / "ca.pem").write_text("")  # a CA but not the recorder's certificate
+    base = ["record", "paper_case1", "--out", str(tmp_path / "rec"), "--secure", str(no_certs)]
+    _, err = wait_done(proc := swarm(*base, "--connect", free_endpoint("tls")))
+    assert proc.returncode == 2 and "recorder.pem not found" in err
+    _, err = wait_done(proc := swarm(*base, "--listen", free_endpoint("tls")))
+    assert proc.returncode == 2 and "drop --listen" in err
+    assert not (tmp_path / "rec" / "run.mcap").exists()
 
 
 # -- without a network: offer() directly -----------------------------------------------------
