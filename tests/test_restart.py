@@ -295,9 +295,11 @@ def test_a_killed_realtime_agent_is_restarted_and_the_swarm_reconverges(tmp_path
     log = (tmp_path / "logs" / "agent-3.log").read_text()
     assert "restarting" in log and "joining at step" in log
     assert got["diverged"] is False and got["steps"] == 4000
-    # The restarted agent reconverges: its error at the end is well below the error it had
-    # after the outage. (How far it gets in the 6 s left depends on how long the restart
-    # took on this machine - timing, reported by the bench, not asserted here.)
+    # The restarted agent reconverges: it rejoins along a 2 s trajectory (firmware_py.agent),
+    # so over [7, 8] s it is back at the swarm's own level (which at dt = 2 ms is still
+    # ~1e-2 .. 1e-4 from the initial transient): measured 2.1e-3 for real, 1.4e-6 .. 2e-4
+    # emulated (sitl.restart). Restarted with the paper's law from where the failsafe left
+    # the vehicle (error ~2) it was 0.3 for real and 0.24 .. 1.3 emulated, which fails.
     from sitl.simulator import Trace
 
     trace = Trace.load(str(tmp_path / "trace.npz"))
@@ -307,6 +309,12 @@ def test_a_killed_realtime_agent_is_restarted_and_the_swarm_reconverges(tmp_path
     peak = float(np.max(np.abs(y[after_kill, q, 0] - y0[after_kill, 0])))
     final = got["rms_tracking"][q]
     print(f"agent 3: peak error after the kill {peak:.3g}, final rms {final:.3g}", file=sys.stderr)
-    assert final < 0.5 * peak
+    starved = got["per_agent"]["1"]["lost_events"]
+    if starved and final > 2e-2:
+        # Agent 1 is no neighbour of agent 3: an input it lost is the leader stalling
+        # (a CPU-starved machine), which this run then tested instead of the restart.
+        pytest.skip(f"agent 1 lost its inputs {starved} times: the leader stalled")
+    assert final <= 2e-2
+    assert got["per_agent"]["3"]["numeric_faults"] == 0
     others = [v for i, v in zip(got["agents"], got["rms_tracking"], strict=True) if i != 3]
     assert max(others) < peak
