@@ -7,6 +7,8 @@ import math
 import os
 import signal
 import socket
+import subprocess
+import sys
 import threading
 
 import pytest
@@ -18,6 +20,7 @@ from bus.transport import Bus, make_config
 from sitl.scenario import load
 from sitl.simulator import InProcessSimulator
 from tests.helpers import (
+    REPO,
     WAIT,
     assert_all_gone,
     assert_same_numbers,
@@ -31,6 +34,7 @@ from tests.helpers import (
     wait_done,
     wait_for_agents,
 )
+from tools.cli import build_parser
 from tools.run import DEFAULT_LISTEN, split_endpoint
 
 
@@ -254,3 +258,21 @@ def test_a_taken_default_endpoint_falls_back_to_a_free_port(tmp_path):
     assert f"{DEFAULT_LISTEN} is taken; listening on tcp/127.0.0.1:" in err
     listen = json.loads((tmp_path / "metrics.json").read_text())["listen"]
     assert listen != DEFAULT_LISTEN and listen.startswith("tcp/127.0.0.1:")
+
+
+def test_the_agent_flags_are_defined_once_and_a_plain_agent_does_not_load_pymavlink():
+    argv = ["agent", "paper_case1", "--id", "2", "--mavlink", "udp:127.0.0.1:14540", "--arm"]
+    # The whole CLI: `vehicle` no longer adds the agent's flags a second time (a conflict).
+    args = build_parser().parse_args(argv)
+    assert (args.mavlink, args.arm, args.takeoff, args.no_land) == (
+        "udp:127.0.0.1:14540", True, None, False,
+    )  # fmt: skip
+    probe = (
+        "import sys; from tools.cli import build_parser; "
+        f"a = build_parser('agent').parse_args({argv!r}); "
+        "print(a.mavlink, a.arm, 'pymavlink' in sys.modules)"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, timeout=WAIT
+    )
+    assert done.stdout.split() == ["udp:127.0.0.1:14540", "True", "False"], done.stderr

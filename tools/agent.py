@@ -4,6 +4,7 @@ Senses ``ns/plant/<i>/meas``, publishes ``ns/agent/<i>/state``, reads its
 neighbours' states (and the leader's ref if b_i > 0), publishes
 ``ns/plant/<i>/cmd`` and a health message at ~10 Hz (and a final one at exit).
 Link faults (--latency/--jitter/--loss) apply here, on the receiving side.
+With ``--mavlink CONN`` it flies a PX4/ArduPilot vehicle instead (``tools.vehicles``).
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import argparse
 
 from .processes import add_process_args, cli_main
+from .vehicles import add_agent_args
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -29,6 +31,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="realtime: seconds after the plant's deadline this agent steps "
         "(default 0.0004, so the meas of the step is in)",
     )
+    add_agent_args(p)  # --mavlink CONN and the flight flags: the agent flies its own vehicle
     p.set_defaults(func=run)
 
 

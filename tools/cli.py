@@ -29,8 +29,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     ``swarm agent ...`` then does not pay for pymavlink, matplotlib or cryptography)."""
     parser = argparse.ArgumentParser(prog="swarm", description=__doc__)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    # ``vehicle`` also adds the --mavlink flags to ``agent``, so the two come together.
-    names = COMMANDS if only is None else (("agent", "vehicle") if only == "agent" else (only,))
+    names = COMMANDS if only is None else (only,)
     for name in names:
         try:
             module = importlib.import_module(f"tools.{name}")

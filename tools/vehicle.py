@@ -7,8 +7,8 @@ the flags override any of them. Without a scenario the flags alone describe the 
 Prints one JSON line (``{"event": "listening", "conn": ...}``) when its socket is up and
 runs until SIGTERM/SIGINT. ``swarm run`` starts these itself for a vehicle scenario.
 
-This module also adds the vehicle flags of ``swarm agent`` (``--mavlink CONN``, ``--arm``,
-``--takeoff H``, ``--no-land``; see ``tools.vehicles``), so all vehicle code lives in one place.
+The vehicle flags of ``swarm agent`` (``--mavlink CONN``, ``--arm``, ``--takeoff H``,
+``--no-land``) are ``tools.vehicles.add_agent_args``, which ``tools.agent`` calls.
 """
 
 from __future__ import annotations
@@ -62,11 +62,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="run at SCHED_FIFO priority N (best effort), e.g. above the agents on one machine",
     )
     p.set_defaults(func=run)
-    agent = sub.choices.get("agent")
-    if agent is not None:
-        from .vehicles import add_agent_args
-
-        add_agent_args(agent)
 
 
 def sim_argv(args: argparse.Namespace) -> list[str]:

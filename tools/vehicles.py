@@ -58,7 +58,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -66,7 +66,6 @@ from bus import keys
 from bus.codec import encode_cmd, encode_meas
 from bus.faults import FaultPlan
 from bus.frames import SwarmFrame
-from bus.mavlink_adapter import LinkLimits, VehicleLink, VehicleLinkError
 from bus.messages import SeqCounter
 from bus.neighbours import LeaderTable
 from bus.transport import Bus
@@ -81,6 +80,10 @@ from .processes import (
     ProcessOptions,
     die_with_parent,
 )
+
+if TYPE_CHECKING:  # pymavlink is imported where a vehicle is flown: every `swarm agent`
+    # process defines the vehicle flags (add_agent_args), few fly one.
+    from bus.mavlink_adapter import LinkLimits, VehicleLink
 
 log = logging.getLogger("swarm.vehicles")
 
@@ -240,6 +243,8 @@ def vehicle_plan(sc: Scenario) -> VehiclePlan:
     if "fence_min" in vt:
         limits_kw["fence_min_enu"] = _triple("vehicles.fence_min", vt["fence_min"])
         limits_kw["fence_max_enu"] = _triple("vehicles.fence_max", vt["fence_max"])
+    from bus.mavlink_adapter import LinkLimits
+
     try:
         limits = LinkLimits(**limits_kw)
     except ValueError as exc:
@@ -453,6 +458,8 @@ class VehicleAgentProcess(AgentProcess):
 
     def _prepare(self) -> int:
         """Connect, wait for the origin, arm and take off if asked, then OFFBOARD/GUIDED hold."""
+        from bus.mavlink_adapter import VehicleLink, VehicleLinkError
+
         plan, flight = self.plan, self.flight
         try:
             self.link = VehicleLink(
@@ -504,6 +511,8 @@ class VehicleAgentProcess(AgentProcess):
         return EXIT_OK
 
     def _land_and_close(self, code: int) -> int:
+        from bus.mavlink_adapter import VehicleLinkError
+
         link = self.link
         assert link is not None
         try:
