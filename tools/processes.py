@@ -77,6 +77,7 @@ from sitl.scenario import Scenario
 from sitl.simulator import Trace
 
 from .fastpath import PolledInbox
+from .lockstep_inbox import LockstepInbox
 from .supervise import CmdFailsafe
 
 log = logging.getLogger("swarm.process")
@@ -93,6 +94,7 @@ TRACE_NAME = "trace.npz"
 PARENT_ENV = "SWARM_PARENT_PID"
 _WAIT_SLICE_S = 0.1  # longest sleep between checks of the stop flag
 _PR_SET_PDEATHSIG = 1
+LEAD_STEPS = 1  # lockstep: the leader publishes the ref of step k + LEAD_STEPS on meas k
 STAMP_WINDOW_S = 0.5  # realtime: inputs stamped further from the receiver's clock are dropped
 REF_PERIOD_S = 0.01  # realtime: the leader's reference every 10 ms (agents predict it between)
 
@@ -458,9 +460,12 @@ class _Part:
         self.ns = opts.ns
         self.dt = sc.dt
         self.steps = sc.steps
-        # Realtime: inputs polled from Zenoh ring channels, no GIL on Zenoh's threads.
-        self.inbox: Inbox | PolledInbox = (
-            PolledInbox(opts.inbox_limit) if opts.mode == "realtime" else Inbox(opts.inbox_limit)
+        # Inputs in Zenoh ring channels, no GIL on Zenoh's threads. Realtime: polled once per
+        # step; lockstep: waited on with a blocking recv (tools/lockstep_inbox.py).
+        self.inbox: LockstepInbox | PolledInbox = (
+            PolledInbox(opts.inbox_limit)
+            if opts.mode == "realtime"
+            else LockstepInbox(opts.inbox_limit)
         )
         self.stop = StopFlag()
         self.watcher: LivelinessWatcher | None = None
@@ -474,13 +479,13 @@ class _Part:
     def peers(self) -> list[tuple[str, int | None]]:
         return []
 
-    def feed(self, bus: Bus, key: str, kind: str, ident: int) -> None:
-        """Samples on ``key`` into the inbox as ``(kind, ident, payload)``."""
+    def feed(self, bus: Bus, key: str, kind: str, ident: int) -> int:
+        """Samples on ``key`` into the inbox as ``(kind, ident, payload)``; returns the slot
+        a lockstep ``take`` can block on."""
         if isinstance(self.inbox, PolledInbox):
             self.inbox.add(bus, key, kind, ident)
-        else:
-            put = self.inbox.put
-            bus.subscribe(key, lambda _k, p: put(kind, ident, p))
+            return 0
+        return self.inbox.add(bus, key, kind, ident)
 
     def subscribe(self, bus: Bus) -> None:
         raise NotImplementedError
@@ -706,13 +711,13 @@ class PlantProcess(_Part):
         )
         self.wall_s = 0.0
         self.publishers: dict[int, Any] = {}
+        self.cmd_slots: list[int] = []  # inbox slot of each agent's cmd key (ids order)
 
     def peers(self) -> list[tuple[str, int | None]]:
         return [("leader", 0), *(("agent", i) for i in self.ids)]
 
     def subscribe(self, bus: Bus) -> None:
-        for i in self.ids:
-            self.feed(bus, keys.plant_cmd(self.ns, i), "cmd", i)
+        self.cmd_slots = [self.feed(bus, keys.plant_cmd(self.ns, i), "cmd", i) for i in self.ids]
         self.publishers = {i: bus.publisher(keys.plant_meas(self.ns, i)) for i in self.ids}
 
     # One step's bookkeeping, shared by both modes and identical to sitl.simulator.
@@ -727,7 +732,7 @@ class PlantProcess(_Part):
         t = k * self.dt
         sent = []
         for q, i in enumerate(self.ids):
-            payload = encode_meas(i, self.seq.next(), t, k, self.plant.x[q])
+            payload = encode_meas(i, self.seq.next(), t, k, self.plant.x[q], self.u[q])
             self.publishers[i].put(payload)
             sent.append((self.publishers[i], payload))
         return sent
@@ -791,7 +796,9 @@ class PlantProcess(_Part):
             waiting = N
             started = last_progress = time.monotonic()
             while waiting:
-                for _kind, i, payload in self.inbox.take(_WAIT_SLICE_S):
+                # Block on the first cmd still missing; take returns whatever else came too.
+                items = self.inbox.take(_WAIT_SLICE_S, self.cmd_slots[have.index(False)])
+                for _kind, i, payload in items:
                     q = self.index[i]
                     if have[q]:
                         # A re-sent copy (or a replay) of a cmd already used: not data.
@@ -822,6 +829,10 @@ class PlantProcess(_Part):
                 if not waiting:
                     break
                 now = time.monotonic()
+                # A take returns on every cmd: check the peers only once the wait went quiet
+                # (a timeout or a liveliness wake) or ran longer than a slice (a flood).
+                if items and now - started <= _WAIT_SLICE_S and not self.stop.is_set():
+                    continue
                 missing = [i for q, i in enumerate(ids) if not have[q]]
                 gone = [i for i in missing if self.gone("agent", i)]
                 if gone or self.stop.is_set():
@@ -964,6 +975,10 @@ class LeaderProcess(_Part):
         self.decoder = Decoder(sc.n, sc.m)
         self.publisher: Any = None
         self.listeners = [i for i in sc.agent_ids if sc.b.get(i, 0.0) > 0.0]
+        # Lockstep: the last tick (meas step) seen, and the refs of steps tick..step, by step.
+        self.tick = -1
+        self.tick_at = 0.0
+        self.sent: list[bytes] = [b""] * (LEAD_STEPS + 1)
 
     def peers(self) -> list[tuple[str, int | None]]:
         peers: list[tuple[str, int | None]] = [("agent", i) for i in self.listeners]
@@ -973,10 +988,7 @@ class LeaderProcess(_Part):
 
     def subscribe(self, bus: Bus) -> None:
         if self.opts.mode == "lockstep":
-            put = self.inbox.put
-            bus.subscribe(
-                keys.plant_meas(self.ns, self.tick_id), lambda _k, p: put("meas", self.tick_id, p)
-            )
+            self.feed(bus, keys.plant_meas(self.ns, self.tick_id), "meas", self.tick_id)
         self.publisher = bus.publisher(keys.leader_ref(self.ns))
 
     def _ref(self, k: int) -> bytes:
@@ -985,51 +997,62 @@ class LeaderProcess(_Part):
         return encode_ref(self.seq.next(), t, k, self.ref)
 
     def run_lockstep(self, bus: Bus) -> int:
-        last_payload = b""
-        waited_since = time.monotonic()
+        # The ref of step k depends on k alone, so the leader runs LEAD_STEPS ahead: on the
+        # plant's meas of step k it publishes the ref of step k + 1 (on the first meas, of
+        # steps 0 and 1). Agents hold a ref of the next step until they get there, so each
+        # step's ref is in before its meas and the leader's hop is off the step's chain.
+        self.tick_at = time.monotonic()
         while self.step < self.steps - 1:
             for _kind, i, payload in self.inbox.take(_WAIT_SLICE_S):
-                fields = self.decoder.parse_meas(payload, i)
-                if fields is None:
-                    continue  # counted in decoder.rejected
-                k = fields[2]
-                if k == self.step + 1:
-                    last_payload = self._ref(k)
-                    self.publisher.put(last_payload)
-                    self.step = k
-                    waited_since = time.monotonic()
-                elif k == self.step and last_payload:
-                    self.publisher.put(last_payload)  # the plant re-sent the step
-                    self.counters["resends"] += 1
-                else:
-                    self.counters["unexpected_step"] += 1
+                self._on_tick(payload, i)
             if self.step >= self.steps - 1:
                 break
             if self.stop.is_set():
                 return self._stopped_or(EXIT_STOPPED, "")
             if self.gone("plant", 0):
-                self.exit_reason = f"the plant left after step {self.step}"
+                self.exit_reason = f"the plant left after step {self.tick}"
                 log.info("leader: %s", self.exit_reason)
                 return EXIT_OK
-            if time.monotonic() - waited_since > self.opts.step_timeout:
+            if time.monotonic() - self.tick_at > self.opts.step_timeout:
                 return self._stopped_or(
                     EXIT_TIMEOUT,
                     f"waited {self.opts.step_timeout:g} s for the plant's meas of step "
-                    f"{self.step + 1} (the step tick)",
+                    f"{self.tick + 1} (the step tick)",
                 )
-        self._linger(last_payload)
+        self._linger()
         self.exit_reason = "done"
         return EXIT_OK
 
-    def _linger(self, last_payload: bytes) -> None:
-        # Answer re-sends of the last step until the plant is done (it may have lost our ref).
+    def _on_tick(self, payload: bytes, sender: int) -> None:
+        """The plant's meas of step k: publish the refs up to k + LEAD_STEPS, or re-send."""
+        fields = self.decoder.parse_meas(payload, sender)
+        if fields is None:
+            return  # counted in decoder.rejected
+        k = fields[2]
+        if k == self.tick + 1:
+            self.tick = k
+            self.tick_at = time.monotonic()
+            last = min(k + LEAD_STEPS, self.steps - 1)
+            while self.step < last:
+                payload = self._ref(self.step + 1)
+                self.publisher.put(payload)
+                self.step += 1
+                self.sent[self.step % len(self.sent)] = payload
+        elif k == self.tick:
+            # The plant re-sent the step (some part lacks an input): our refs of steps k
+            # and on may be what was lost.
+            for s in range(k, self.step + 1):
+                self.publisher.put(self.sent[s % len(self.sent)])
+            self.counters["resends"] += 1
+        else:
+            self.counters["unexpected_step"] += 1
+
+    def _linger(self) -> None:
+        # Answer re-sends of the last steps until the plant is done (it may have lost a ref).
         deadline = time.monotonic() + self.opts.step_timeout
         while not self.stop.is_set() and not self.gone("plant", 0) and time.monotonic() < deadline:
             for _kind, i, payload in self.inbox.take(_WAIT_SLICE_S):
-                fields = self.decoder.parse_meas(payload, i)
-                if fields is not None and fields[2] == self.step:
-                    self.publisher.put(last_payload)
-                    self.counters["resends"] += 1
+                self._on_tick(payload, i)
 
     def ref_every(self) -> int:
         """Realtime: publish the reference every this many steps.
@@ -1113,6 +1136,11 @@ class AgentProcess(_Part):
         self.pub_health: Any = None
         self.health_seq = SeqCounter()
         self.last_health = -math.inf
+        # Lockstep: inbox slots to block on, and a ref of the next step held until then.
+        self.meas_slot = self.ref_slot = 0
+        self.state_slots: dict[int, int] = {}
+        self.ref_ahead: bytes | None = None
+        self.plant_left = False
 
     def peers(self) -> list[tuple[str, int | None]]:
         peers: list[tuple[str, int | None]] = [("plant", 0)]
@@ -1123,11 +1151,12 @@ class AgentProcess(_Part):
 
     def subscribe(self, bus: Bus) -> None:
         ns, i = self.ns, self.id
-        self.feed(bus, keys.plant_meas(ns, i), "meas", i)
-        for j in self.neighbours:
-            self.feed(bus, keys.agent_state(ns, j), "state", j)
+        self.meas_slot = self.feed(bus, keys.plant_meas(ns, i), "meas", i)
+        self.state_slots = {
+            j: self.feed(bus, keys.agent_state(ns, j), "state", j) for j in self.neighbours
+        }
         if self.hears_leader:
-            self.feed(bus, keys.leader_ref(ns), "ref", 0)
+            self.ref_slot = self.feed(bus, keys.leader_ref(ns), "ref", 0)
         self.pub_state = bus.publisher(keys.agent_state(ns, i))
         self.pub_cmd = bus.publisher(keys.plant_cmd(ns, i))
         self.pub_health = bus.publisher(keys.agent_health(ns, i))
@@ -1154,23 +1183,37 @@ class AgentProcess(_Part):
     def run_lockstep(self, bus: Bus) -> int:
         node, dt = self.node, self.dt
         self.last_state = self.last_cmd = b""
+        arrived = self.arrived = dict.fromkeys(self.neighbours, False)
+        meas_slot = self.meas_slot
+
+        def meas_in() -> bool:
+            return self.meas_ok
+
+        def inputs_in() -> bool:
+            return self.ref_ok and all(arrived.values())
+
+        def meas_where() -> int:
+            return meas_slot
+
         for k in range(self.steps):
             t = k * dt
             self.k, self.t = k, t
             self.meas_ok = False
             self.sensed = False
-            self.arrived = {j: False for j in self.neighbours}
+            for j in arrived:
+                arrived[j] = False
             self.ref_ok = not self.hears_leader
-            code = self._wait(lambda: self.meas_ok, self._missing_meas)
-            if code != EXIT_OK:
+            if self.ref_ahead is not None:  # the leader runs a step ahead (LeaderProcess)
+                held, self.ref_ahead = self.ref_ahead, None
+                self._handle_lockstep((("ref", 0, held),))
+            code = self._wait(meas_in, self._missing_meas, meas_where)
+            if code != EXIT_OK or self.plant_left:
                 return code
             self.last_state = node.sense(t, k)
             self.sensed = True
             self.pub_state.put(self.last_state)
-            code = self._wait(
-                lambda: self.ref_ok and all(self.arrived.values()), self._missing_inputs
-            )
-            if code != EXIT_OK:
+            code = self._wait(inputs_in, self._missing_inputs, self._first_missing)
+            if code != EXIT_OK or self.plant_left:
                 return code
             node.deliver(t)
             self.last_cmd = self._checked_cmd(node.act(t, k), t, k)
@@ -1189,7 +1232,7 @@ class AgentProcess(_Part):
         self.ref_ok = True
         deadline = time.monotonic() + self.opts.step_timeout
         while not self.stop.is_set() and not self.gone("plant", 0) and time.monotonic() < deadline:
-            self._handle_lockstep(self.inbox.take(_WAIT_SLICE_S))
+            self._handle_lockstep(self.inbox.take(_WAIT_SLICE_S, self.meas_slot))
 
     def _missing_meas(self) -> str:
         return f"the plant's meas of step {self.k}"
@@ -1203,17 +1246,32 @@ class AgentProcess(_Part):
             what.append(f"the leader's ref of step {self.k}")
         return " and ".join(what)
 
-    def _wait(self, done: Callable[[], bool], what: Callable[[], str]) -> int:
+    def _first_missing(self) -> int:
+        """The inbox slot of an input the step still waits for."""
+        for j, ok in self.arrived.items():
+            if not ok:
+                return self.state_slots[j]
+        return self.ref_slot
+
+    def _wait(
+        self, done: Callable[[], bool], what: Callable[[], str], wait_on: Callable[[], int]
+    ) -> int:
+        if done():
+            return EXIT_OK
         started = time.monotonic()
-        timeout = 0.0
         while True:
-            self._handle_lockstep(self.inbox.take(timeout))
+            items = self.inbox.take(_WAIT_SLICE_S, wait_on())
+            self._handle_lockstep(items)
             if done():
                 return EXIT_OK
-            timeout = _WAIT_SLICE_S
             if self.stop.is_set():
                 return self._stopped_or(EXIT_STOPPED, "")
+            # A take returns on every input: check the peers only once the wait went quiet
+            # (a timeout or a liveliness wake) or ran longer than a slice (a flood).
+            if items and time.monotonic() - started <= _WAIT_SLICE_S:
+                continue
             if self.gone("plant", 0):
+                self.plant_left = True  # the run is over (not an error of this agent)
                 self.exit_reason = f"the plant left at step {self.k}"
                 log.info("agent %d: %s", self.id, self.exit_reason)
                 return EXIT_OK
@@ -1297,6 +1355,12 @@ class AgentProcess(_Part):
                     self.peek_seq[0] = fields[0]
                     self.ref_ok = True
                     node.receive_ref(payload, t)
+                elif s == k + 1:
+                    # The leader runs a step ahead: used when this agent gets to step k + 1.
+                    if self.ref_ahead is None:
+                        self.ref_ahead = payload
+                    else:
+                        c["resent_ignored"] += 1
                 elif s == k - 1:
                     c["resent_ignored"] += 1
                 elif s < k:
