@@ -9,7 +9,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 from pathlib import Path
 
 import pytest
@@ -21,7 +20,6 @@ from tools.processes import (
     EXIT_PEER_GONE,
     EXIT_STOPPED,
     EXIT_TIMEOUT,
-    Inbox,
     add_process_args,
     options_from_args,
     parse_t0,
@@ -71,21 +69,6 @@ def finish(procs: list[subprocess.Popen]) -> list[tuple[int, str]]:
 
 
 # -- pure parts ----------------------------------------------------------------------------------
-
-
-def test_inbox_hands_items_over_in_order_and_counts_what_it_drops():
-    inbox = Inbox(limit=3)
-    for k in range(5):
-        inbox.put("state", 2, b"%d" % k)
-    assert inbox.take() == [("state", 2, b"0"), ("state", 2, b"1"), ("state", 2, b"2")]
-    assert inbox.dropped == 2 and inbox.received == 3
-    assert inbox.take() == []
-
-
-def test_inbox_take_wakes_when_an_item_arrives_from_another_thread():
-    inbox = Inbox()
-    threading.Timer(0.05, inbox.put, ("meas", 1, b"x")).start()
-    assert inbox.take(timeout=WAIT) == [("meas", 1, b"x")]
 
 
 def test_cli_flags_override_the_bus_table_and_the_entry_point_is_not_dialled_by_itself():

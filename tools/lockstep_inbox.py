@@ -72,6 +72,7 @@ class LockstepInbox:
         self._watchdog: threading.Thread | None = None
         self._pushed: deque[Item] = deque()  # items handed over by put (tests, tools)
         self._lock = threading.Lock()
+        self._pushed_event = threading.Event()  # what a take with no rings waits on
 
     def add(self, bus: Bus, key: str, kind: str, ident: int) -> int:
         """Subscribe to ``key``; returns its slot (for ``take(wait_on=...)``)."""
@@ -87,6 +88,7 @@ class LockstepInbox:
                 self.dropped += 1
                 return
             self._pushed.append((kind, ident, payload))
+        self._pushed_event.set()
         self.wake()
 
     def wake(self, *_args: object) -> None:
@@ -132,6 +134,7 @@ class LockstepInbox:
             with self._lock:
                 out.extend(self._pushed)
                 self._pushed.clear()
+                self._pushed_event.clear()
 
     def take(self, timeout: float = 0.0, wait_on: int = 0) -> list[Item]:
         """Everything pending; if nothing is, block up to ``timeout`` s on slot ``wait_on``."""
@@ -140,8 +143,7 @@ class LockstepInbox:
         if not out and timeout > 0.0:
             if self._rings:
                 self._block(wait_on, timeout, out)
-            else:  # nothing subscribed (tests): only put can bring anything
-                time.sleep(min(timeout, WATCH_S))
+            elif self._pushed_event.wait(timeout):  # nothing subscribed: only put brings items
                 self._drain(out)
         self.received += len(out)
         return out
@@ -154,6 +156,10 @@ class LockstepInbox:
             )
             self._watchdog.start()
         self._waiting = (time.monotonic() + timeout, key)
+        if self._pushed:  # put before _waiting was set: its wake went nowhere
+            self._waiting = None
+            self._drain(out)
+            return
         try:
             sample = subscriber.recv()  # GIL released until a sample (or a wake) arrives
         finally:

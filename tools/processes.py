@@ -7,16 +7,20 @@ one by hand (e.g. on separate machines). Keys (``bus.keys``): ``ns/plant/<i>/mea
 
 Every process: subscribes, declares its liveliness token, then waits (bounded by
 ``startup_timeout``) for the tokens of the parts it exchanges data with, so its
-first messages find their subscribers. Zenoh callbacks only append raw payloads
-to an ``Inbox`` (never block, never decode into the controller); the process's
-own thread drains it, so the agent step (``bus.agent_node.AgentNode``) and the
-fault channels run on one thread. SIGTERM/SIGINT set a stop flag that every
-wait checks; sessions and publishers close through their context managers.
+first messages find their subscribers. Zenoh puts raw payloads into one ring
+channel per key (in Rust, no Python on Zenoh's threads); the process's own
+thread drains them (``tools.lockstep_inbox.LockstepInbox``: blocking on the
+input it waits for; realtime ``tools.fastpath.PolledInbox``: once per step), so
+the agent step (``bus.agent_node.AgentNode``) and the fault channels run on one
+thread. SIGTERM/SIGINT set a stop flag that every wait checks; sessions and
+publishers close through their context managers.
 
 Lockstep (deterministic, same numbers as ``sitl.simulator``), one step k:
   1. the plant publishes every agent's meas of step k (true x_i(t_k));
-  2. the leader publishes the ref of step k when it sees the plant's meas of
+  2. the leader publishes the ref of step k + 1 when it sees the plant's meas of
      step k (it subscribes to one agent's meas key: the step tick is the meas);
+     the ref depends on k alone, so agents hold it until step k + 1, and it is
+     in before the step's meas (one hop fewer on each step's chain);
   3. agent i waits for its meas of step k, senses, publishes its state, waits
      for the raw arrival (before fault injection) of every neighbour's state of
      step k and, if b_i > 0, the ref of step k, then ``deliver(t_k)``,
@@ -26,7 +30,8 @@ Lockstep (deterministic, same numbers as ``sitl.simulator``), one step k:
      integrates to k + 1 exactly as ``sitl.simulator`` does.
   Stall recovery: a plant that got no new cmd for ``resend_after`` seconds
   publishes the meas of step k again (same bytes); an agent that sees a meas it
-  already used re-publishes its last state (and cmd), the leader its last ref.
+  already used re-publishes its last state (and cmd), the leader its refs of
+  steps k and k + 1.
   Receivers ignore copies of what they already have (counted as
   ``resent_ignored``, not rejected), so a message lost at start-up (a
   subscription not yet propagated) costs time, never a different result.
@@ -56,7 +61,6 @@ import signal
 import sys
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -300,46 +304,6 @@ def add_process_args(p: argparse.ArgumentParser) -> None:
 
 
 # -- plumbing ----------------------------------------------------------------------------------
-
-
-class Inbox:
-    """Raw messages from Zenoh callbacks to the process's thread: (kind, id, payload).
-
-    ``put`` never blocks and never raises; beyond ``limit`` pending items new ones
-    are dropped and counted (a flood must not eat the memory).
-    """
-
-    def __init__(self, limit: int = 100_000) -> None:
-        self._items: deque[tuple[str, int, bytes]] = deque()
-        self._cond = threading.Condition()
-        self.limit = limit
-        self.dropped = 0
-        self.received = 0
-
-    def put(self, kind: str, ident: int, payload: bytes) -> None:
-        with self._cond:
-            if len(self._items) >= self.limit:
-                self.dropped += 1
-                return
-            self._items.append((kind, ident, payload))
-            self.received += 1
-            self._cond.notify()
-
-    def wake(self, *_args: object) -> None:
-        """Wake a waiting ``take`` (e.g. a liveliness change)."""
-        with self._cond:
-            self._cond.notify_all()
-
-    def take(self, timeout: float = 0.0) -> list[tuple[str, int, bytes]]:
-        """Everything pending, waiting up to ``timeout`` s for the first item."""
-        with self._cond:
-            if not self._items and timeout > 0.0:
-                self._cond.wait(timeout)
-            if not self._items:
-                return []
-            items = list(self._items)
-            self._items.clear()
-            return items
 
 
 class StopFlag:
@@ -1526,7 +1490,7 @@ def read_report(folder: Path, role: str, process_id: int) -> dict[str, Any] | No
 
 __all__: Sequence[str] = [
     "ProcessOptions",
-    "Inbox",
+    "LockstepInbox",
     "StopFlag",
     "PlantProcess",
     "LeaderProcess",
