@@ -119,6 +119,25 @@ def forge(intruder: zenoh.Session, stop: threading.Event, sent: list[int]) -> No
         stop.wait(0.02)
 
 
+class Forging:
+    """``forge`` on its own thread for the ``with`` block; ``sent`` counts its puts."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.stop = threading.Event()
+        self.sent = [0]
+        self.thread = threading.Thread(
+            target=forge, args=(session, self.stop, self.sent), daemon=True
+        )
+
+    def __enter__(self) -> Forging:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.stop.set()
+        self.thread.join(WAIT)
+
+
 def test_secure_swarm_refuses_outsiders_and_holds_agent3_to_its_keys(
     tmp_path: Path, certs: Path, other_ca: Path
 ):
@@ -128,18 +147,14 @@ def test_secure_swarm_refuses_outsiders_and_holds_agent3_to_its_keys(
         "run", "paper_case1", "--out", str(tmp_path), "--secure", str(certs), "--listen",
         endpoint, "--no-record", "--quiet", *sets(overrides),
     )  # fmt: skip
-    stop = threading.Event()
-    sent = [0]
     seen = Seen()
     try:
         observer = open_when_up(lambda: client_config(certs, "recorder", None, endpoint), proc)
         with observer:
             observer.declare_subscriber("swarm/**", seen)
             intruder = zenoh.open(client_config(certs, "agent", 3, endpoint))
-            with intruder:
+            with intruder, Forging(intruder) as forging:
                 assert link_identities(intruder) == ["router"]
-                forger = threading.Thread(target=forge, args=(intruder, stop, sent), daemon=True)
-                forger.start()
                 # Outsiders: no certificate, or an "agent-3" signed by another CA: no link.
                 no_cert = zenoh.Config()
                 apply_entries(
@@ -162,15 +177,12 @@ def test_secure_swarm_refuses_outsiders_and_holds_agent3_to_its_keys(
                 )
                 assert refused(foreign)
                 _, err = wait_done(proc)
-                stop.set()
-                forger.join(WAIT)
     finally:
-        stop.set()
         if proc.poll() is None:
             proc.kill()
             proc.wait()
     assert proc.returncode == 0, err
-    assert sent[0] > 0
+    assert forging.sent[0] > 0
     # The observer heard the swarm (real states of agent 2, the leader's refs) and the
     # intruder on its own key, but none of the forged messages.
     real_states = seen.on("swarm/agent/2/state")
@@ -199,27 +211,20 @@ def test_secure_run_records_every_agent_and_a_recorder_certificate_puts_nothing(
         "run", "paper_case1", "--out", str(tmp_path), "--secure", str(certs), "--listen",
         endpoint, "--quiet", *sets(overrides),
     )  # fmt: skip
-    stop = threading.Event()
-    sent = [0]
     try:
         # A second holder of the recorder's certificate tries to speak for agent 2 and the
         # leader: the hub lets a recorder read everything and put nothing.
         rogue = open_when_up(lambda: client_config(certs, "recorder", None, endpoint), proc)
-        with rogue:
+        with rogue, Forging(rogue) as forging:
             assert link_identities(rogue) == ["router"]
-            forger = threading.Thread(target=forge, args=(rogue, stop, sent), daemon=True)
-            forger.start()
             _, err = wait_done(proc)
-            stop.set()
-            forger.join(WAIT)
     finally:
-        stop.set()
         if proc.poll() is None:
             proc.kill()
             proc.wait()
     assert proc.returncode == 0, err
     assert "not recording" not in err
-    assert sent[0] > 0
+    assert forging.sent[0] > 0
     got = json.loads((tmp_path / "metrics.json").read_text())
     assert got["secure"] is True and got["recorded"] is True
     assert any(p["role"] == "recorder" and p["exit_code"] == 0 for p in got["processes"])
@@ -237,8 +242,16 @@ def test_secure_run_records_every_agent_and_a_recorder_certificate_puts_nothing(
         missing = set(range(got["steps"])) - {m["step"] for m in msgs}
         assert len(missing) < 0.1 * got["steps"], (topic, sorted(missing)[:10])
     assert all(FORGED not in m["x"] for msgs in states.values() for m in msgs)
-    # Nothing the rogue put reached an agent, and the numbers are the in-process ones.
-    assert got["rejected_messages"] == [0, 0, 0, 0]
+    # Nothing the rogue put reached an agent: no garbage or far-ahead seq was rejected (a
+    # forged message accepted would change the numbers, which are the in-process ones). A
+    # genuine leader ref re-sent in a stall may come in late: stale, counted, harmless.
+    rejected = {
+        (i, k)
+        for i, c in got["per_agent"].items()
+        for k, v in c.items()
+        if k.startswith("rejected_") and k != "rejected_messages" and v
+    }
+    assert {k for _i, k in rejected} <= {"rejected_leader_stale_seq"}, rejected
     assert_same_numbers(got, InProcessSimulator(load("paper_case1", overrides)).run().metrics)
 
 
