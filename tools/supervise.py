@@ -6,9 +6,12 @@ the restart with ``restarted`` / ``back``. Only agents restart: a new agent proc
 starts from a clean state (observers re-initialised from its first measurement,
 adaptive gains at K0), joins the running swarm at the current step of the swarm
 clock and is heard again because its sequence numbers start at the wall clock
-(``bus.messages.SeqCounter``). The plant holds the physics (and the trace) and the
-leader the time base, so their failure still stops the run. A part that keeps
-crashing (``max_restarts``) stops the run too, rather than looping.
+(``bus.messages.SeqCounter``). It comes back to the consensus trajectory along a
+2 s rejoin trajectory from wherever the failsafe left its vehicle
+(``firmware_py.agent``; docs/controller.md, "Restart and rejoin"). The plant holds
+the physics (and the trace) and the leader the time base, so their failure still
+stops the run. A part that keeps crashing (``max_restarts``) stops the run too,
+rather than looping.
 
 Lockstep cannot restart anything: the plant waits for every agent at every step
 and a fresh agent cannot produce the state of a step it never sensed, so
