@@ -696,7 +696,7 @@ class PlantProcess(_Part):
         t = k * self.dt
         sent = []
         for q, i in enumerate(self.ids):
-            payload = encode_meas(i, self.seq.next(), t, k, self.plant.x[q], self.u[q])
+            payload = encode_meas(i, self.seq.next(), t, k, self.plant.x[q])
             self.publishers[i].put(payload)
             sent.append((self.publishers[i], payload))
         return sent
