@@ -328,12 +328,12 @@ class Launcher:
             self.parts.append(Part("recorder", 0, rec, self.logs / "recorder.log"))
         self.parts.append(Part("plant", 0, [*py, "plant", *plant_args], self.logs / "plant.log"))
         leader_args = list(common)
-        if "--rt-priority" in leader_args:
-            # The reference is smooth and stamped: agents predict it to their own time, so
-            # the leader needs no real-time priority - and every SCHED_FIFO process counts
-            # towards the kernel's RT bandwidth limit (95 %), past which all of them stall.
+        if self.mode == "realtime" and self.args.rt_priority:
+            # Below the agents: the reference is smooth and stamped (agents predict it to
+            # their own time) and sent every 10 ms, so it costs little RT bandwidth; but as
+            # SCHED_OTHER it stalled up to 0.5 s behind other work, and agents then hold.
             k = leader_args.index("--rt-priority")
-            del leader_args[k : k + 2]
+            leader_args[k + 1] = str(max(1, self.args.rt_priority - 1))
         self.parts.append(
             Part("leader", 0, [*py, "leader", *leader_args], self.logs / "leader.log")
         )
