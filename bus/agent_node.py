@@ -127,7 +127,7 @@ class CheckedDecoder(Decoder):
     def _checked(self, fields: Any) -> Any:
         if fields is None:
             return None
-        if fields[0] > time.time_ns() // 1000 + SEQ_HORIZON_US:
+        if fields[0] > _time_ns() // 1000 + SEQ_HORIZON_US:
             self.rejected["future_seq"] += 1
             return None
         window = self.stamp_window
@@ -136,14 +136,26 @@ class CheckedDecoder(Decoder):
             return None
         return fields
 
+    # The parent's methods by name, not super(): these run for every message.
     def parse_state_v(self, payload: bytes, key_sender: int) -> Any:
-        return self._checked(super().parse_state_v(payload, key_sender))
+        fields = _parse_state_v(self, payload, key_sender)
+        if fields is None or (
+            self.stamp_window is None and fields[0] <= _time_ns() // 1000 + SEQ_HORIZON_US
+        ):
+            return fields  # the common case of _checked, without its call
+        return self._checked(fields)
 
     def parse_ref(self, payload: bytes, key_sender: int = LEADER_ID) -> Any:
-        return self._checked(super().parse_ref(payload, key_sender))
+        return self._checked(_parse_ref(self, payload, key_sender))
 
     def parse_meas(self, payload: bytes, key_sender: int) -> Any:
-        return self._checked(super().parse_meas(payload, key_sender))
+        return self._checked(_parse_meas(self, payload, key_sender))
+
+
+_time_ns = time.time_ns
+_parse_state_v = Decoder.parse_state_v
+_parse_ref = Decoder.parse_ref
+_parse_meas = Decoder.parse_meas
 
 
 def _positive(name: str, v: Any) -> float:

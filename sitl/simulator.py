@@ -15,7 +15,6 @@ leader tables), with an in-memory hand-over instead of Zenoh. One step k:
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -144,13 +143,16 @@ class InProcessSimulator:
         rec_x, rec_xh, rec_y0, rec_u, rec_d, rec_dh = [], [], [], [], [], []
         parse_cmd = self.cmd_decoder.parse_cmd
         diverged = False
+        # isfinite(v) and |v| < bound, in C: bound.__gt__(nan) is False.
+        below_bound = float(DIVERGENCE_BOUND).__gt__
+        row_x = [v for x in plant.x for v in x]
         wall0 = time.perf_counter()
         report_every = max(1, steps // 100)
         for k in range(steps):
             t = k * dt
             self.leader.derivatives(t, ref)
             rec_y0.append(list(ref))
-            rec_x.append([v for x in plant.x for v in x])
+            rec_x.append(row_x)
             ref_payload = encode_ref(k + 1, t, k, ref)
             for q, node in enumerate(node_list):
                 if hears_leader[q]:  # b_i = 0: the reference is not this agent's input
@@ -182,9 +184,10 @@ class InProcessSimulator:
             except (OverflowError, ValueError, ZeroDivisionError):
                 diverged = True
             rec_d.append([v for d in plant.d_last for v in d])
-            if diverged or not all(
-                math.isfinite(v) and abs(v) < DIVERGENCE_BOUND for x in plant.x for v in x
-            ):
+            if diverged:
+                break
+            row_x = [v for x in plant.x for v in x]  # also the next step's record
+            if not all(map(below_bound, map(abs, row_x))):
                 diverged = True
                 break
             if progress is not None and k % report_every == 0:

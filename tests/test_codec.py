@@ -420,7 +420,8 @@ def _near_valid(draw_value: st.SearchStrategy) -> st.SearchStrategy[list]:
         arr += [draw(v) for v in vectors]
         for _ in range(draw(st.integers(0, 3))):
             index = draw(st.integers(0, len(arr) - 1))
-            if index >= 6 and draw(st.booleans()):  # one element of a vector
+            vector_field = index >= 6 and type(arr[index]) is list and arr[index]
+            if vector_field and draw(st.booleans()):  # one element of a vector
                 vector = list(arr[index])
                 vector[draw(st.integers(0, len(vector) - 1))] = draw(element)
                 arr[index] = vector
