@@ -12,8 +12,8 @@ the callback and Condition, and a shorter round trip.
 Lockstep always knows which input it waits for (the meas; then the first
 neighbour state or ref still missing; the first cmd still missing), so
 ``take(timeout, wait_on=slot)`` drains every ring without blocking and, if
-nothing was there, blocks on that slot's ring, then drains the rest again.
-Samples of the other keys wait in their rings until then. Within one key the
+nothing was there, blocks on that slot's ring and drains that ring. Samples
+of the other keys wait in their rings until the next take. Within one key the
 order is kept; across keys a take returns them ring by ring (the lockstep steps
 only depend on the order within a key).
 
@@ -106,30 +106,39 @@ class LockstepInbox:
         except Exception:  # the session is closing: nothing waits any more
             pass
 
+    def _is_wake(self, sample: Any) -> bool:
+        """Whether an empty sample is this inbox's own wake (counted), not data."""
+        attachment = sample.attachment
+        if attachment is not None and attachment.to_bytes() == self._token:
+            self.wakeups += 1
+            return True
+        return False
+
     def _keep(self, kind: str, ident: int, sample: Any, out: list[Item]) -> None:
-        if sample.kind != self._put_kind:
-            return
-        payload = sample.payload.to_bytes()
-        if not payload:
-            attachment = sample.attachment
-            if attachment is not None and attachment.to_bytes() == self._token:
-                self.wakeups += 1
-                return
-        out.append((kind, ident, payload))
+        if sample.kind == self._put_kind:
+            payload = sample.payload.to_bytes()
+            if payload or not self._is_wake(sample):
+                out.append((kind, ident, payload))
+
+    def _drain_ring(self, ring: tuple[str, int, Any, str], out: list[Item]) -> None:
+        kind, ident, subscriber, _key = ring
+        try_recv, put_kind = subscriber.try_recv, self._put_kind
+        count = 0
+        while (sample := try_recv()) is not None:
+            count += 1
+            if sample.kind == put_kind:
+                payload = sample.payload.to_bytes()
+                if payload or not self._is_wake(sample):
+                    out.append((kind, ident, payload))
+        if count >= self.capacity:
+            self.dropped += 1  # the ring was full: older samples may have been overwritten
 
     def _drain(self, out: list[Item]) -> None:
-        capacity, keep = self.capacity, self._keep
-        for kind, ident, subscriber, _key in self._rings:
-            count = 0
-            try_recv = subscriber.try_recv
-            while True:
-                sample = try_recv()
-                if sample is None:
-                    break
-                count += 1
-                keep(kind, ident, sample, out)
-            if count >= capacity:
-                self.dropped += 1  # the ring was full: older samples may have been overwritten
+        for ring in self._rings:
+            self._drain_ring(ring, out)
+        self._take_pushed(out)
+
+    def _take_pushed(self, out: list[Item]) -> None:
         if self._pushed:
             with self._lock:
                 out.extend(self._pushed)
@@ -149,7 +158,8 @@ class LockstepInbox:
         return out
 
     def _block(self, slot: int, timeout: float, out: list[Item]) -> None:
-        kind, ident, subscriber, key = self._rings[slot]
+        ring = self._rings[slot]
+        kind, ident, subscriber, key = ring
         if self._watchdog is None:
             self._watchdog = threading.Thread(
                 target=self._watch, name="lockstep-watchdog", daemon=True
@@ -165,7 +175,10 @@ class LockstepInbox:
         finally:
             self._waiting = None
         self._keep(kind, ident, sample, out)
-        self._drain(out)
+        # Only this ring again: the others were empty a moment ago, and the next take
+        # drains them before it blocks (one try_recv per ring and take fewer).
+        self._drain_ring(ring, out)
+        self._take_pushed(out)
 
     def _watch(self) -> None:
         session = self._session
