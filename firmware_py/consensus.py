@@ -139,6 +139,118 @@ class ConsensusErrors:
         now: float,
     ) -> list[float]:
         """Fill ``e``, ``e_top_prev``, ``nu_sum``, ``deg_now`` and ``y0n``; returns e."""
+        if self.n == 3:
+            return self._update_n3(x, slots, leader, now)
+        return self._update_any(x, slots, leader, now)
+
+    def _update_n3(
+        self, x: Sequence[float], slots: Sequence[NeighbourSlot], leader: LeaderSlot, now: float
+    ) -> list[float]:
+        """``_update_any`` unrolled for n = 3 (the paper's agents): the same operations in
+        the same order on locals, so bit-identical to it (tests/test_consensus.py)."""
+        b, axis, dt = self.b, self.axis, self.dt
+        comp_none = self.compensation == "none"
+        observer = self.compensation == "observer"
+        x0, x1, x2 = x[0], x[1], x[2]
+        x_top_prev = self._x_top_prev
+        step = now - self._now_prev
+        if 1.5 * dt <= step < 1e3 * dt:
+            dt = step
+        if x_top_prev != x_top_prev:
+            x_top_prev = x2
+        e0 = e1 = e2 = 0.0
+        top_prev = 0.0
+        nu_sum = 0.0
+        nu_change = 0.0
+        deg = b
+        base = axis * 3
+        xj = self._xj
+        raw_prev = self._raw_top_prev
+        for slot in slots:
+            if not slot.valid:
+                continue
+            w = slot.weight
+            sx = slot.x
+            tau = now - slot.stamp
+            if comp_none or tau <= 0.0:
+                xj_top = sx[base + 2]
+                e0 += w * (x0 - sx[base])
+                e1 += w * (x1 - sx[base + 1])
+                e2 += w * (x2 - xj_top)
+                nuj = slot.nu[axis]
+                nu_sum += w * nuj
+                hist = raw_prev.get(slot.agent_id)
+                if hist is None:
+                    hist = raw_prev[slot.agent_id] = [xj_top, nuj]
+                top_prev += w * (x_top_prev - hist[0])
+                nu_change += w * (nuj - hist[1])
+                hist[0] = xj_top
+                hist[1] = nuj
+            else:
+                if observer and slot.v_valid:
+                    vb = axis * 5
+                    sv = slot.v
+                    xj[0], xj[1], xj[2], xj[3], xj[4] = (
+                        sv[vb],
+                        sv[vb + 1],
+                        sv[vb + 2],
+                        sv[vb + 3],
+                        sv[vb + 4],
+                    )
+                    length = 5
+                else:
+                    xj[0], xj[1], xj[2], xj[3] = sx[base], sx[base + 1], sx[base + 2], slot.nu[axis]
+                    length = 4
+                prev = _taylor_at(xj, length, tau - dt if tau > dt else 0.0, 2)
+                taylor_in_place(xj, length, tau)
+                e0 += w * (x0 - xj[0])
+                e1 += w * (x1 - xj[1])
+                e2 += w * (x2 - xj[2])
+                nu_sum += w * xj[3]
+                top_prev += w * (x_top_prev - prev)
+                if raw_prev:
+                    raw_prev.pop(slot.agent_id, None)
+            deg += w
+        if b > 0.0:
+            ly = leader.y
+            ybase = axis * 4
+            tau = now - leader.stamp
+            if not comp_none and tau > 0.0:
+                yl = self._vj
+                yl[0], yl[1], yl[2], yl[3] = ly[ybase], ly[ybase + 1], ly[ybase + 2], ly[ybase + 3]
+                yl[4] = self.top_rate
+                prev = _taylor_at(yl, 5, tau - dt if tau > dt else 0.0, 2)
+                taylor_in_place(yl, 5, tau)
+                y0, y1, y2, y3 = yl[0], yl[1], yl[2], yl[3]
+            else:
+                y0, y1, y2, y3 = ly[ybase], ly[ybase + 1], ly[ybase + 2], ly[ybase + 3]
+                hist = raw_prev.get(-1)
+                if hist is None:
+                    hist = raw_prev[-1] = [y2, 0.0]
+                prev = hist[0]
+                hist[0] = y2
+            e0 += b * (x0 - y0)
+            e1 += b * (x1 - y1)
+            e2 += b * (x2 - y2)
+            top_prev += b * (x_top_prev - prev)
+            self.y0n = y3
+        else:
+            self.y0n = 0.0
+        e = self.e
+        e[0], e[1], e[2] = e0, e1, e2
+        self._x_top_prev = x2
+        self._now_prev = now
+        self.step_dt = dt
+        self.e_top_prev = top_prev
+        self.nu_change = nu_change
+        self.nu_sum = nu_sum
+        self.deg_now = deg if deg > 0.0 else self.degree
+        return e
+
+    def _update_any(
+        self, x: Sequence[float], slots: Sequence[NeighbourSlot], leader: LeaderSlot, now: float
+    ) -> list[float]:
+        """``update`` for any n (the reference ``_update_n3`` must equal)."""
         n, e, b, axis, dt = self.n, self.e, self.b, self.axis, self.dt
         comp = self.compensation
         nm1 = n - 1
@@ -247,6 +359,71 @@ class ConsensusErrors:
         differencing successive references (open loop: no feedback through v).
         False if no input had an estimate.
         """
+        if self.n == 3:
+            return self._leader_estimate_n3(slots, leader, now, out)
+        return self._leader_estimate_any(slots, leader, now, out)
+
+    def _leader_estimate_n3(
+        self, slots: Sequence[NeighbourSlot], leader: LeaderSlot, now: float, out: list[float]
+    ) -> bool:
+        """``_leader_estimate_any`` unrolled for n = 3: same operations, same order."""
+        vb = self.axis * 5
+        a0 = a1 = a2 = a3 = a4 = 0.0
+        wsum = 0.0
+        vj = self._vj
+        for slot in slots:
+            if not (slot.valid and slot.v_valid):
+                continue
+            w = slot.weight
+            tau = now - slot.stamp
+            if tau > 0.0:
+                taylor_copy(slot.v, vb, vj, 0, 5, tau)
+                v0, v1, v2, v3, v4 = vj[0], vj[1], vj[2], vj[3], vj[4]
+            else:
+                sv = slot.v
+                v0, v1, v2, v3, v4 = sv[vb], sv[vb + 1], sv[vb + 2], sv[vb + 3], sv[vb + 4]
+            a0 += w * v0
+            a1 += w * v1
+            a2 += w * v2
+            a3 += w * v3
+            a4 += w * v4
+            wsum += w
+        b = self.b
+        if b > 0.0 and leader.valid:
+            ly = leader.y
+            lb = self.axis * 4
+            top = ly[lb + 3]
+            span = leader.stamp - self._rate_stamp
+            if not self._rate_valid or span < 0.0:
+                self._rate_stamp, self._rate_top, self._rate_valid = leader.stamp, top, True
+            elif span >= RATE_SPAN:
+                self.top_rate = (top - self._rate_top) / span
+                self._rate_stamp, self._rate_top = leader.stamp, top
+            v0, v1, v2, v3, v4 = ly[lb], ly[lb + 1], ly[lb + 2], top, self.top_rate
+            tau = now - leader.stamp
+            if tau > 0.0:
+                vj[0], vj[1], vj[2], vj[3], vj[4] = v0, v1, v2, v3, v4
+                taylor_in_place(vj, 5, tau)
+                v0, v1, v2, v3, v4 = vj[0], vj[1], vj[2], vj[3], vj[4]
+            a0 += b * v0
+            a1 += b * v1
+            a2 += b * v2
+            a3 += b * v3
+            a4 += b * v4
+            wsum += b
+        if wsum <= 0.0:
+            return False
+        out[vb] = a0 / wsum
+        out[vb + 1] = a1 / wsum
+        out[vb + 2] = a2 / wsum
+        out[vb + 3] = a3 / wsum
+        out[vb + 4] = a4 / wsum
+        return True
+
+    def _leader_estimate_any(
+        self, slots: Sequence[NeighbourSlot], leader: LeaderSlot, now: float, out: list[float]
+    ) -> bool:
+        """``leader_estimate`` for any n (the reference ``_leader_estimate_n3`` must equal)."""
         n, axis = self.n, self.axis
         n2 = n + 2
         vb = axis * n2
@@ -296,6 +473,13 @@ class ConsensusErrors:
 
 def _taylor_at(v: list[float], length: int, tau: float, k: int) -> float:
     """Entry k of the Taylor prediction of v over tau, without touching v."""
+    # term_m = term_{m-1} * (tau / m) from term_0 = 1.0, so term_1 is exactly tau: the
+    # unrolled rows below form the same products in the same order as the loop.
+    rows = length - k - 1
+    if rows == 2:  # k = n - 1 with the estimate v's n + 2 entries
+        return v[k] + v[k + 1] * tau + v[k + 2] * (tau * (tau / 2))
+    if rows == 1:  # k = n - 1 with a state's n entries and nu
+        return v[k] + v[k + 1] * tau
     acc = v[k]
     term = 1.0
     for m in range(1, length - k):
@@ -309,6 +493,37 @@ RATE_SPAN = 0.004  # s between the leader samples differenced for y0^(n+1)
 
 def taylor_in_place(v: list[float], length: int, tau: float) -> None:
     """v[k] <- sum_m v[k+m] tau^m / m!  (chain of integrators, top derivative held)."""
+    # The terms tau^m / m! do not depend on the row k: formed once, as the loop forms
+    # them (term *= tau / m from 1.0), and each row sums in the loop's order, so the
+    # unrolled lengths (n + 1 and n + 2 for n = 2, 3) are bit-identical to the loop.
+    if length == 5:
+        t2 = tau * (tau / 2)
+        t3 = t2 * (tau / 3)
+        t4 = t3 * (tau / 4)
+        v1, v2, v3, v4 = v[1], v[2], v[3], v[4]
+        v[0] = v[0] + v1 * tau + v2 * t2 + v3 * t3 + v4 * t4
+        v[1] = v1 + v2 * tau + v3 * t2 + v4 * t3
+        v[2] = v2 + v3 * tau + v4 * t2
+        v[3] = v3 + v4 * tau
+        return
+    if length == 4:
+        t2 = tau * (tau / 2)
+        t3 = t2 * (tau / 3)
+        v1, v2, v3 = v[1], v[2], v[3]
+        v[0] = v[0] + v1 * tau + v2 * t2 + v3 * t3
+        v[1] = v1 + v2 * tau + v3 * t2
+        v[2] = v2 + v3 * tau
+        return
+    if length == 3:
+        v1, v2 = v[1], v[2]
+        v[0] = v[0] + v1 * tau + v2 * (tau * (tau / 2))
+        v[1] = v1 + v2 * tau
+        return
+    _taylor_in_place_loop(v, length, tau)
+
+
+def _taylor_in_place_loop(v: list[float], length: int, tau: float) -> None:
+    """taylor_in_place for any length: the reference the unrolled lengths must equal."""
     for k in range(length - 1):
         acc = v[k]
         term = 1.0
@@ -316,6 +531,40 @@ def taylor_in_place(v: list[float], length: int, tau: float) -> None:
             term *= tau / m
             acc += v[k + m] * term
         v[k] = acc
+
+
+def taylor_copy(
+    src: Sequence[float], src_at: int, dst: list[float], dst_at: int, length: int, tau: float
+) -> None:
+    """dst[dst_at + k] <- the Taylor prediction over tau of src[src_at:src_at + length].
+
+    The same arithmetic as copying the block and calling ``taylor_in_place`` on it,
+    without the copy.
+    """
+    if length == 5:
+        t2 = tau * (tau / 2)
+        t3 = t2 * (tau / 3)
+        t4 = t3 * (tau / 4)
+        v0, v1, v2, v3, v4 = (
+            src[src_at],
+            src[src_at + 1],
+            src[src_at + 2],
+            src[src_at + 3],
+            src[src_at + 4],
+        )
+        dst[dst_at] = v0 + v1 * tau + v2 * t2 + v3 * t3 + v4 * t4
+        dst[dst_at + 1] = v1 + v2 * tau + v3 * t2 + v4 * t3
+        dst[dst_at + 2] = v2 + v3 * tau + v4 * t2
+        dst[dst_at + 3] = v3 + v4 * tau
+        dst[dst_at + 4] = v4
+        return
+    for k in range(length):
+        acc = src[src_at + k]
+        term = 1.0
+        for m in range(1, length - k):
+            term *= tau / m
+            acc += src[src_at + k + m] * term
+        dst[dst_at + k] = acc
 
 
 _COMPENSATION = {
