@@ -32,13 +32,14 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 
-from .consensus import BarrierConsensusLaw, LinearConsensusLaw, taylor_in_place
+from .consensus import BarrierConsensusLaw, LinearConsensusLaw, taylor_copy
 from .disturbance_observer import DisturbanceObserver
 from .high_gain_observer import CascadedHighGainObserver, PlainHighGainObserver
 from .model import Model
 from .params import ControllerParams, ObserverParams
 from .signals import LeaderSlot, NeighbourSlot
 
+_isfinite = math.isfinite
 MEASUREMENTS = ("full", "output")
 REJOIN_S = 2.0  # s for a reset agent's offset to the consensus trajectory to reach zero
 
@@ -113,7 +114,6 @@ class AgentController:
         self.v = [0.0] * ((n + 2) * m)
         self.v_stamp = -math.inf
         self.v_valid = False
-        self._vtmp = [0.0] * (n + 2)
         self.numeric_faults = 0
         self.steps = 0
         self._fresh = True  # re-initialise observers at the next sense()
@@ -159,45 +159,51 @@ class AgentController:
         """Measurement -> observers -> ``state`` and ``nu`` (step phase 1)."""
         n, m, meas = self.n, self.m, self.meas
         self._faulted = False
-        for v in meas:
-            if not math.isfinite(v):
-                self._fault()
-                return
+        if not all(map(_isfinite, meas)):
+            self._fault()
+            return
         output = self.measurement == "output"
+        fresh, barrier, dt = self._fresh, self.barrier, self.dt
+        u_prev, f_out, g_out, d_out = self.u, self._f, self._g, self.d_hat
         # A real-time loop that skipped periods: (27) was integrated over one dt at the
         # last act, but the plant ran for the whole interval (lockstep: exactly dt).
-        gap = t - self._t_act - self.dt
-        if gap >= 0.5 * self.dt and self.barrier and not self._fresh:
+        gap = t - self._t_act - dt
+        if gap >= 0.5 * dt and barrier and not fresh:
             for a in range(m):
-                self.dobs[a].propagate(self._f[a], self._g[a], self.u[a], gap)
+                self.dobs[a].propagate(f_out[a], g_out[a], u_prev[a], gap)
+        model_f, model_g = self.model.f, self.model.g
+        state, nu = self.state, self.nu
         for a in range(m):
             base = a * n
+            top = base + n
             xa = self._xa[a]
             if output:
-                xh = self.observers[a].update(meas[base]) if not self._fresh else None
+                obs = self.observers[a]
+                xh = obs.update(meas[base]) if not fresh else None
                 if xh is None:
-                    self.observers[a].reset(meas[base])
-                    xh = self.observers[a].x_hat
-                for k in range(n):
-                    xa[k] = xh[k]
+                    obs.reset(meas[base])
+                    xh = obs.x_hat
+                xa[:] = xh
                 xa[0] = meas[base]  # y and x_n are measured (note 8)
-                xa[n - 1] = meas[base + n - 1]
+                xa[n - 1] = meas[top - 1]
+            elif m == 1:
+                xa[:] = meas
             else:
                 for k in range(n):
                     xa[k] = meas[base + k]
             dob = self.dobs[a]
-            if self._fresh:
-                dob.reset(xa[n - 1])
-            d_hat = dob.update(xa[n - 1], self.dt) if self.barrier else 0.0
-            f = self.model.f(xa)
-            g = self.model.g(xa)
-            if g == 0.0 or not (math.isfinite(f) and math.isfinite(g) and math.isfinite(d_hat)):
+            x_n = xa[n - 1]
+            if fresh:
+                dob.reset(x_n)
+            d_hat = dob.update(x_n, dt) if barrier else 0.0
+            f = model_f(xa)
+            g = model_g(xa)
+            if g == 0.0 or not (_isfinite(f) and _isfinite(g) and _isfinite(d_hat)):
                 self._fault()  # (1) needs g != 0: u is undefined here
                 return
-            self._f[a], self._g[a], self.d_hat[a] = f, g, d_hat
-            self.nu[a] = f + g * self.u[a] + d_hat
-            for k in range(n):
-                self.state[base + k] = xa[k]
+            f_out[a], g_out[a], d_out[a] = f, g, d_hat
+            nu[a] = f + g * u_prev[a] + d_hat
+            state[base:top] = xa
         if t < self._rejoin_end:
             # Publish the state the law uses (as with a formation offset), so that no
             # neighbour is pulled towards where the outage left this vehicle.
@@ -222,10 +228,11 @@ class AgentController:
         if self._rejoin_armed:
             self._start_rejoin(t, slots, leader)
         shifted = t < self._rejoin_end
-        dt = self.dt
+        dt, barrier, u_out = self.dt, self.barrier, self.u
+        f_in, g_in, d_in, nu_in = self._f, self._g, self.d_hat, self.nu
         for a in range(self.m):
             dob = self.dobs[a]
-            x_law, f_law = self._xa[a], self._f[a]
+            x_law, f_law = self._xa[a], f_in[a]
             if shifted:
                 # The law tracks consensus + o(t): it sees x - o, and o^(n) is a known input.
                 o = self._rejoin_offset(a, t)
@@ -234,26 +241,18 @@ class AgentController:
                     x_law[k] = self._xa[a][k] - o[k]
                 f_law -= o[self.n]
             u = self.laws[a].update(
-                t,
-                x_law,
-                f_law,
-                self._g[a],
-                self.d_hat[a],
-                dob.s_d,
-                self.nu[a],
-                slots,
-                leader,
+                t, x_law, f_law, g_in[a], d_in[a], dob.s_d, nu_in[a], slots, leader
             )
-            if not math.isfinite(u):
+            if not _isfinite(u):
                 self._fault()
-                return self.u
-            self.u[a] = u
-            if self.barrier:
-                dob.propagate(self._f[a], self._g[a], u, dt)
+                return u_out
+            u_out[a] = u
+            if barrier:
+                dob.propagate(f_in[a], g_in[a], u, dt)
         self._t_act = t
         self._update_leader_estimate(t, slots, leader)
         self.steps += 1
-        return self.u
+        return u_out
 
     def _start_rejoin(self, t: float, slots: Sequence[NeighbourSlot], leader: LeaderSlot) -> None:
         """o(t0) = e(t0) / D per axis, and the polynomial that takes it to zero at t0 + T.
@@ -313,6 +312,14 @@ class AgentController:
             self.v_stamp = t
             self.v_valid = True
 
+    def rate_applied(self, axis: int) -> float:
+        """x_n' over the current step as the disturbance observer integrates it (27).
+
+        f + g u + d_hat with this step's u: what a prediction of the next measurement
+        must use to stay consistent with the observer (``nu`` holds the previous u).
+        """
+        return self._f[axis] + self._g[axis] * self.u[axis] + self.d_hat[axis]
+
     def leader_estimate_at(self, t: float, out: list[float], max_age: float = 0.1) -> bool:
         """The leader estimate predicted to ``t`` (for publishing with the state).
 
@@ -326,15 +333,12 @@ class AgentController:
         tau = t - self.v_stamp
         if tau > max_age:
             return False
-        buf = self._vtmp
-        for a in range(self.m):
-            base = a * n2
-            for k in range(n2):
-                buf[k] = self.v[base + k]
-            if tau > 0.0:
-                taylor_in_place(buf, n2, tau)
-            for k in range(n2):
-                out[base + k] = buf[k]
+        v = self.v
+        if tau > 0.0:
+            for base in range(0, self.m * n2, n2):
+                taylor_copy(v, base, out, base, n2, tau)
+        else:
+            out[: self.m * n2] = v
         return True
 
     def hold(self, t: float) -> list[float]:

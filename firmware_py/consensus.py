@@ -488,6 +488,8 @@ def _taylor_at(v: list[float], length: int, tau: float, k: int) -> float:
     return acc
 
 
+_tanh = math.tanh
+
 RATE_SPAN = 0.004  # s between the leader samples differenced for y0^(n+1)
 
 
@@ -557,6 +559,15 @@ def taylor_copy(
         dst[dst_at + 2] = v2 + v3 * tau + v4 * t2
         dst[dst_at + 3] = v3 + v4 * tau
         dst[dst_at + 4] = v4
+        return
+    if length == 4:
+        t2 = tau * (tau / 2)
+        t3 = t2 * (tau / 3)
+        v0, v1, v2, v3 = src[src_at], src[src_at + 1], src[src_at + 2], src[src_at + 3]
+        dst[dst_at] = v0 + v1 * tau + v2 * t2 + v3 * t3
+        dst[dst_at + 1] = v1 + v2 * tau + v3 * t2
+        dst[dst_at + 2] = v2 + v3 * tau
+        dst[dst_at + 3] = v3
         return
     for k in range(length):
         acc = src[src_at + k]
@@ -657,18 +668,22 @@ class BarrierConsensusLaw(_ConsensusLaw):
         slots: Sequence[NeighbourSlot],
         leader: LeaderSlot,
     ) -> float:
-        n = self.n
         errors = self.errors
         e = errors.update(x, nu_own, slots, leader, now)
-        alpha, beta = self._alpha, self._beta
         chi = 0.0
-        for k in range(n):
-            chi += alpha[k] * sig(e[k], beta[k])  # (20)
+        for ek, ak, bk in zip(e, self._alpha, self._beta, strict=True):  # (20), sig inlined
+            if ek > 0.0:
+                chi += ak * ek**bk
+            elif ek < 0.0:
+                chi += ak * -((-ek) ** bk)
+            else:
+                chi += ak * 0.0
         # (24)-(25): s = (h[k] - h[k-1]) / dt with h = e^(n-1) + int chi + s_d, where
         # e^(n-1)[k-1] is recomputed from this step's samples (ConsensusErrors).
         dt = errors.step_dt  # dt, or the real interval after skipped periods
-        if self._started:
-            s = (e[n - 1] - errors.e_top_prev) / dt + self.chi + (s_d - self.sd_prev) / dt
+        started = self._started
+        if started:
+            s = (e[-1] - errors.e_top_prev) / dt + self.chi + (s_d - self.sd_prev) / dt
             # Remark 5 makes the law use u_j of the previous step, so over the last
             # step every neighbour's true x_j,n' differed from the nu_j the law
             # cancelled by nu_j[k] - nu_j[k-1]: a mismatch this agent *knows*. It is
@@ -679,10 +694,13 @@ class BarrierConsensusLaw(_ConsensusLaw):
             s += errors.nu_change
         else:
             s = 0.0
-        k_s = self.gain.update(s, dt) if self._started else self.gain.gain
-        self.u_s -= dt * k_s * math.tanh(self._a * s)  # (21), smoothed sgn (note 4)
-        nbr, deg, y0n = errors.nu_sum, errors.deg_now, errors.y0n
-        u = (self.b * y0n + nbr - deg * (d_hat + f) - chi + self.u_s) / (deg * g)  # (19)
+        k_s = self.gain.update(s, dt) if started else self.gain.gain
+        u_s = self.u_s - dt * k_s * _tanh(self._a * s)  # (21), smoothed sgn (note 4)
+        self.u_s = u_s
+        deg = errors.deg_now
+        u = (self.b * errors.y0n + errors.nu_sum - deg * (d_hat + f) - chi + u_s) / (
+            deg * g
+        )  # (19)
         self.sd_prev = s_d
         self.s = s
         self.chi = chi
