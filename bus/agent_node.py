@@ -283,10 +283,12 @@ class AgentNode:
     def _predict_measurement(self, t: float) -> None:
         """A step without a new measurement (late in real time): the last one, predicted.
 
-        Along the chain of integrators with the agent's own x_n' estimate nu. A
-        stale sample would otherwise freeze x while the observer's phi runs on,
-        and the jump in s_d (and in the differenced sliding variable) when the
-        sample finally comes kicks u by orders of magnitude.
+        Along the chain of integrators with x_n' = f + g u + d_hat as the disturbance
+        observer integrated it over the step (``rate_applied``), so s_d = phi - x_n does
+        not move. A stale sample would freeze x while phi runs on, and the jump in s_d
+        when the sample comes kicks u by orders of magnitude; predicting with ``nu``
+        (which holds the previous u) moved s_d by g (u - u_prev) dt instead, enough to
+        push the observer's barrier gain to its cap: d_hat, then u, spiked by ~10-50.
         """
         c, n = self.controller, self.n
         tau = t - self.meas_stamp
@@ -297,7 +299,7 @@ class AgentNode:
             base = a * n
             for k in range(n):
                 buf[k] = raw[base + k]
-            buf[n] = c.nu[a]
+            buf[n] = c.rate_applied(a)
             taylor_in_place(buf, n + 1, tau)
             for k in range(n):
                 meas[base + k] = buf[k]
