@@ -9,6 +9,11 @@ directly. Measured here (2 processes ping-ponging one 120 B message, loaded
 2-core box): ~30-45 us of CPU per round trip and process against ~45-65 us with
 the callback and Condition, and a shorter round trip.
 
+Every take drains every ring first, so no sample waits in its ring for more
+than a step: a late copy is still seen as the previous step's (``resent_ignored``)
+rather than fed, as an old replay, through the fault channels, whose random
+draws would then differ from the in-process simulator's.
+
 Lockstep always knows which input it waits for (the meas; then the first
 neighbour state or ref still missing; the first cmd still missing), so
 ``take(timeout, wait_on=slot)`` drains every ring without blocking and, if
@@ -120,10 +125,9 @@ class LockstepInbox:
             if payload or not self._is_wake(sample):
                 out.append((kind, ident, payload))
 
-    def _drain_ring(self, ring: tuple[str, int, Any, str], out: list[Item]) -> None:
+    def _drain_ring(self, ring: tuple[str, int, Any, str], out: list[Item], count: int = 0) -> None:
         kind, ident, subscriber, _key = ring
         try_recv, put_kind = subscriber.try_recv, self._put_kind
-        count = 0
         while (sample := try_recv()) is not None:
             count += 1
             if sample.kind == put_kind:
@@ -177,7 +181,7 @@ class LockstepInbox:
         self._keep(kind, ident, sample, out)
         # Only this ring again: the others were empty a moment ago, and the next take
         # drains them before it blocks (one try_recv per ring and take fewer).
-        self._drain_ring(ring, out)
+        self._drain_ring(ring, out, count=1)  # with the sample recv took
         self._take_pushed(out)
 
     def _watch(self) -> None:
