@@ -12,7 +12,11 @@ from firmware_py.consensus import (
     BarrierConsensusLaw,
     ConsensusErrors,
     LinearConsensusLaw,
+    _taylor_at,
+    _taylor_in_place_loop,
     sig,
+    taylor_copy,
+    taylor_in_place,
 )
 from firmware_py.params import ControllerParams
 from firmware_py.signals import LeaderSlot, NeighbourSlot
@@ -396,3 +400,132 @@ def test_leader_estimate_has_the_leader_as_fixed_point_on_a_delayed_ring():
     for i in ids:
         assert valid[i]
         assert v[i][: N + 1] == pytest.approx(y_now[: N + 1], abs=1e-6)
+
+
+# --- the unrolled fast paths equal the generic code bit for bit ------------------------------
+
+finite = st.floats(-50.0, 50.0, allow_nan=False)
+
+
+def bits(values) -> list[str]:
+    """Exact representation (float.hex tells -0.0 from 0.0)."""
+    return [float(v).hex() for v in values]
+
+
+@settings(max_examples=200)
+@given(
+    st.lists(finite, min_size=7, max_size=7),
+    st.integers(1, 7),
+    st.floats(0.0, 0.3),
+)
+def test_unrolled_taylor_equals_the_loop(values, length, tau):
+    ref = list(values)
+    _taylor_in_place_loop(ref, length, tau)
+    fast = list(values)
+    taylor_in_place(fast, length, tau)
+    assert bits(fast) == bits(ref)
+    # taylor_copy from an offset block into another buffer: the same numbers, source intact.
+    at = 7 - length
+    src = [0.0] * at + list(values[:length])
+    dst = [1.0] * (length + 2)
+    taylor_copy(src, at, dst, 2, length, tau)
+    in_place = list(values[:length])
+    _taylor_in_place_loop(in_place, length, tau)
+    assert bits(dst[2:]) == bits(in_place)
+    assert dst[:2] == [1.0, 1.0]
+    assert src[at:] == list(values[:length])
+    for k in range(length):
+        assert _taylor_at(values, length, tau, k).hex() == in_place[k].hex()
+
+
+def _random_inputs(draw_rng, axis: int, m: int, with_leader: bool):
+    """Slots and a leader with a mix of fresh, delayed, invalid and estimate-less samples."""
+    slots = []
+    for j, w in ((2, 1.0), (3, 0.5), (5, 2.0)):
+        s = NeighbourSlot(j, w, N, m)
+        s.x[:] = [draw_rng.uniform(-3, 3) for _ in s.x]
+        s.nu[:] = [draw_rng.uniform(-3, 3) for _ in s.nu]
+        s.v[:] = [draw_rng.uniform(-3, 3) for _ in s.v]
+        s.v_valid = draw_rng.random() < 0.7
+        s.valid = draw_rng.random() < 0.9
+        slots.append(s)
+    ld = LeaderSlot(N, m)
+    ld.y[:] = [draw_rng.uniform(-3, 3) for _ in ld.y]
+    ld.valid = with_leader
+    return slots, ld
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.sampled_from(["none", "predict", "observer"]),
+    st.sampled_from([0.0, 1.5]),
+    st.sampled_from([(0, 1), (1, 2)]),
+    st.integers(0, 2**32 - 1),
+)
+def test_n3_update_and_leader_estimate_equal_the_generic_code(comp, b, axis_m, seed):
+    import random
+
+    axis, m = axis_m
+    rng = random.Random(seed)
+    fast = ConsensusErrors(N, b, 3.5 + b, axis, comp, DT)
+    ref = ConsensusErrors(N, b, 3.5 + b, axis, comp, DT)
+    slots, ld = _random_inputs(rng, axis, m, with_leader=b > 0.0)
+    out_fast = [0.0] * ((N + 2) * m)
+    out_ref = [0.0] * ((N + 2) * m)
+    now = 1.0
+    for _ in range(40):
+        # Mostly one step on (lockstep), sometimes a skipped period; stamps now or late.
+        now += DT if rng.random() < 0.8 else 3 * DT
+        for s in slots:
+            s.stamp = now if rng.random() < 0.5 else now - rng.choice([0.5, 1.0, 7.0]) * DT
+            s.x[rng.randrange(len(s.x))] += rng.uniform(-0.1, 0.1)
+            s.nu[axis] += rng.uniform(-0.1, 0.1)
+            s.v[rng.randrange(len(s.v))] += rng.uniform(-0.1, 0.1)
+        ld.stamp = now if rng.random() < 0.5 else now - rng.choice([1.0, 5.0]) * DT
+        ld.y[rng.randrange(len(ld.y))] += rng.uniform(-0.1, 0.1)
+        x = [rng.uniform(-3, 3) for _ in range(N)]
+        e_fast = list(fast._update_n3(x, slots, ld, now))
+        e_ref = list(ref._update_any(x, slots, ld, now))
+        assert bits(e_fast) == bits(e_ref)
+        for name in ("e_top_prev", "nu_sum", "nu_change", "deg_now", "y0n", "step_dt"):
+            assert getattr(fast, name).hex() == getattr(ref, name).hex(), name
+        ok_fast = fast._leader_estimate_n3(slots, ld, now, out_fast)
+        ok_ref = ref._leader_estimate_any(slots, ld, now, out_ref)
+        assert ok_fast == ok_ref
+        assert bits(out_fast) == bits(out_ref)
+        assert fast.top_rate.hex() == ref.top_rate.hex()
+
+
+def test_update_dispatches_to_the_unrolled_path_for_n3_only():
+    calls = []
+
+    class Spy(ConsensusErrors):
+        __slots__ = ()
+
+        def _update_n3(self, *args):
+            calls.append("n3")
+            return super()._update_n3(*args)
+
+        def _update_any(self, *args):
+            calls.append("any")
+            return super()._update_any(*args)
+
+    ld = leader([0.0, 0.0, 0.0, 0.0])
+    Spy(3, 1.0, 1.0).update([0.0] * 3, 0.0, [], ld, 0.0)
+    Spy(2, 1.0, 1.0).update([0.0] * 2, 0.0, [], leader([0.0, 0.0, 0.0]), 0.0)
+    assert calls == ["n3", "any"]
+
+
+@settings(max_examples=100)
+@given(st.lists(st.sampled_from([0.0, -0.0, 1e-9, -1e-9, 0.3, -2.5, 7.0]), min_size=N, max_size=N))
+def test_barrier_law_chi_is_the_sum_of_alpha_sig_20(e_values):
+    # x - leader = e with b = 1 and no neighbour: chi must be sum alpha_k sig(e_k)^beta_k
+    # summed in k order, bit for bit (sig is inlined in the law).
+    p = params()
+    law = BarrierConsensusLaw(p, [], 1.0, DT)
+    ld = leader([0.0] * (N + 1))
+    law_step(law, 0.0, list(e_values), 0.0, 1.0, 0.0, 0.0, [], ld)
+    chi = 0.0
+    for k in range(N):
+        chi += p.alpha[k] * sig(law.errors.e[k], p.beta[k])
+    assert law.chi.hex() == chi.hex()
