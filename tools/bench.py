@@ -453,6 +453,11 @@ def bench_bus(sizes: Sizes) -> dict[str, Any]:
             "ours": ours,
             "raw": raw,
             "payload_bytes": sent.get("payload_bytes"),
+            # Where our extra goes: stamp -> put returned at the sender (ours: encode_state
+            # + Publisher.put), and NeighbourTable.offer at the receiver (decode + store).
+            "send_ours": sent.get("send_ours"),
+            "send_raw": sent.get("send_raw"),
+            "ours_offer": got.get("ours_offer"),
             "pacing_hz_per_path": 1000,
             "warmup_dropped": sizes.bus_warmup,
         },

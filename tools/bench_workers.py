@@ -116,19 +116,26 @@ class _Samples:
 
 
 class _TimedTable(NeighbourTable):
-    """A NeighbourTable that stamps the arrival once ``offer`` stored the sample."""
+    """A NeighbourTable that stamps the arrival once ``offer`` stored the sample.
+
+    It also keeps how long ``offer`` itself took (decode + store, ``offer_ns``): the
+    receiving end's share of our extra. Its entry stamp is in our path, never in raw's.
+    """
 
     def __init__(self, samples: _Samples, n: int, m: int) -> None:
         super().__init__({SENDER_ID: 1.0}, n, m)
         self.samples = samples
         self.slot_of_sender = self.slot(SENDER_ID)
+        self.offer_ns = _Samples(samples.total, samples.warmup)
 
     def offer(self, payload: bytes, key_sender: int, received_at: float) -> bool:
+        entered = time.monotonic_ns()
         ok = super().offer(payload, key_sender, received_at)
         if ok:
             now = time.monotonic_ns()
             slot = self.slot_of_sender
             self.samples.record(slot.seq - 1, now - round(slot.stamp * 1e9))
+            self.offer_ns.record(slot.seq - 1, now - entered)
         return ok
 
 
@@ -158,6 +165,7 @@ def oneway_recv(args: argparse.Namespace) -> int:
         result = {
             "ours": ours.summary(),
             "raw": raw.summary(),
+            "ours_offer": table.offer_ns.summary(),
             "table_rejected": {k: v for k, v in table.rejected.items() if v},
         }
     _emit(result)
@@ -184,6 +192,8 @@ def oneway_send(args: argparse.Namespace) -> int:
         time.sleep(0.2)  # let the second subscription's declaration arrive too
         monotonic_ns = time.monotonic_ns
         counter = [0, 0]
+        # Stamp -> put returned, per path: the sending end's share (our codec + wrapper).
+        send_ours, send_raw = _Samples(total, args.warmup), _Samples(total, args.warmup)
 
         def step(_k: int, _t: float) -> bool:
             # Alternate our path and bare zenoh (by count: an overrun skips deadlines).
@@ -191,11 +201,13 @@ def oneway_send(args: argparse.Namespace) -> int:
                 i = counter[0]
                 now = monotonic_ns()
                 ours.put(encode_state(SENDER_ID, i + 1, now * 1e-9, i, x, nu, v))
+                send_ours.record(i, monotonic_ns() - now)
                 counter[0] = i + 1
             else:
                 i = counter[1]
                 now = monotonic_ns()
                 raw.put(now.to_bytes(STAMP_BYTES, "little") + i.to_bytes(4, "little") + pad)
+                send_raw.record(i, monotonic_ns() - now)
                 counter[1] = i + 1
             return counter[1] < total
 
@@ -203,7 +215,15 @@ def oneway_send(args: argparse.Namespace) -> int:
         loop.run(step)
         time.sleep(0.3)  # the last samples leave before the session closes
         raw.undeclare()
-    _emit({"sent_ours": counter[0], "sent_raw": counter[1], "payload_bytes": size})
+    _emit(
+        {
+            "sent_ours": counter[0],
+            "sent_raw": counter[1],
+            "payload_bytes": size,
+            "send_ours": send_ours.summary(),
+            "send_raw": send_raw.summary(),
+        }
+    )
     return 0
 
 
