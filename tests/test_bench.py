@@ -143,3 +143,19 @@ def test_builtin_scenario_for_the_firmware_agent_matches_the_issue():
     sc = load("paper_case1")
     assert sc.neighbours(bench.FIRMWARE_AGENT) == {2: 1.0, 4: 1.0}
     assert sc.b[bench.FIRMWARE_AGENT] == 1.0
+
+
+def test_bus_section_counts_every_sample_and_splits_where_our_time_goes():
+    # A real two-process run (Zenoh over loopback), smoke-sized: every timed sample
+    # arrived on both paths, and the breakdown covers the same samples as the latency.
+    out = bench.bench_bus(bench.SMOKE)
+    detail = out["bus_detail"]
+    kept = bench.SMOKE.bus_samples
+    for path in ("ours", "raw"):
+        assert detail[path]["count"] == kept and detail[path]["lost"] == 0, detail[path]
+        assert detail[path]["rejected"] == 0
+    for part in ("send_ours", "send_raw", "ours_offer"):
+        assert detail[part]["count"] == kept and detail[part]["rejected"] == 0, detail[part]
+        assert 0 < detail[part]["p50"] <= detail[part]["p99"]
+    # Decode + store is part of the one-way time it is split from.
+    assert detail["ours_offer"]["p50"] < out["bus_oneway_us_p50"]
