@@ -197,9 +197,21 @@ def test_secure_swarm_refuses_outsiders_and_holds_agent3_to_its_keys(
     got = json.loads((tmp_path / "metrics.json").read_text())
     assert got["secure"] is True
     # Nothing forged reached an agent (not even to be rejected), and the numbers are exactly
-    # those of the in-process simulator.
-    assert got["rejected_messages"] == [0, 0, 0, 0]
+    # those of the in-process simulator. Only a genuine leader ref re-sent through the hub in
+    # a stall may come in after its step: stale, counted, harmless (forged ones would show as
+    # far-ahead seqs or garbage, and an accepted one would change the numbers).
+    assert rejection_reasons(got) <= {"rejected_leader_stale_seq"}
     assert_same_numbers(got, InProcessSimulator(load("paper_case1", overrides)).run().metrics)
+
+
+def rejection_reasons(metrics: dict) -> set[str]:
+    """Every ``rejected_*`` reason that some agent counted at least once."""
+    return {
+        k
+        for c in metrics["per_agent"].values()
+        for k, v in c.items()
+        if k.startswith("rejected_") and k != "rejected_messages" and v
+    }
 
 
 def test_secure_run_records_every_agent_and_a_recorder_certificate_puts_nothing(
@@ -245,13 +257,7 @@ def test_secure_run_records_every_agent_and_a_recorder_certificate_puts_nothing(
     # Nothing the rogue put reached an agent: no garbage or far-ahead seq was rejected (a
     # forged message accepted would change the numbers, which are the in-process ones). A
     # genuine leader ref re-sent in a stall may come in late: stale, counted, harmless.
-    rejected = {
-        (i, k)
-        for i, c in got["per_agent"].items()
-        for k, v in c.items()
-        if k.startswith("rejected_") and k != "rejected_messages" and v
-    }
-    assert {k for _i, k in rejected} <= {"rejected_leader_stale_seq"}, rejected
+    assert rejection_reasons(got) <= {"rejected_leader_stale_seq"}
     assert_same_numbers(got, InProcessSimulator(load("paper_case1", overrides)).run().metrics)
 
 
