@@ -250,7 +250,13 @@ class AgentController:
             if barrier:
                 dob.propagate(f_in[a], g_in[a], u, dt)
         self._t_act = t
-        self._update_leader_estimate(t, slots, leader)
+        ok = True
+        v = self.v
+        for law in self.laws:
+            ok = law.errors.leader_estimate(slots, leader, t, v) and ok
+        if ok:
+            self.v_stamp = t
+            self.v_valid = True
         self.steps += 1
         return u_out
 
@@ -301,16 +307,6 @@ class AgentController:
             out[k] = acc * scale
             scale *= inv_t
         return out
-
-    def _update_leader_estimate(
-        self, t: float, slots: Sequence[NeighbourSlot], leader: LeaderSlot
-    ) -> None:
-        ok = True
-        for a in range(self.m):
-            ok = self.laws[a].errors.leader_estimate(slots, leader, t, self.v) and ok
-        if ok:
-            self.v_stamp = t
-            self.v_valid = True
 
     def rate_applied(self, axis: int) -> float:
         """x_n' over the current step as the disturbance observer integrates it (27).

@@ -86,10 +86,12 @@ class BarrierAdaptiveGain:
     def update(self, sigma: float, dt: float) -> float:
         """Advance the gain to this sample of sigma and return K(t, sigma)."""
         mag = sigma if sigma >= 0.0 else -sigma
+        omega = self.omega
         if self.phase == BARRIER:
-            if mag < self.omega:
-                k = self.omega * self.p / (self.omega - mag)
-                self.gain = k if k < self.k_max else self.k_max
+            if mag < omega:
+                k = omega * self.p / (omega - mag)
+                k_max = self.k_max
+                self.gain = k if k < k_max else k_max
             else:
                 # Stepped out of the barrier: adapt upward from the present gain.
                 self.phase = ADAPTIVE
@@ -100,11 +102,9 @@ class BarrierAdaptiveGain:
                 self.gain = min(self.gain, 2.0 * self.p) + self.rate * mag * dt
         else:
             crossed = self._started and (sigma == 0.0 or (sigma > 0.0) != (self._last_sigma > 0.0))
-            if (crossed and mag < self.omega) or (
-                self._started and mag <= self.entry_band * self.omega
-            ):
+            if (crossed and mag < omega) or (self._started and mag <= self.entry_band * omega):
                 self.phase = BARRIER
-                self.gain = self.omega * self.p / (self.omega - mag)
+                self.gain = omega * self.p / (omega - mag)
             elif crossed:
                 # Sampled sigma jumped across zero and over the whole barrier band:
                 # the gain is already more than enough; growing it further only

@@ -15,6 +15,8 @@ import math
 
 from .barrier_gain import BarrierAdaptiveGain
 
+_tanh = math.tanh
+
 
 class DisturbanceObserver:
     """Estimates the lumped disturbance d_i of one axis from x_n and the known f, g."""
@@ -45,8 +47,9 @@ class DisturbanceObserver:
         s_d = self.phi - x_n
         self.s_d = s_d
         k = self.gain.update(s_d, dt)
-        self.d_hat = -k * math.tanh(self.a * s_d)
-        return self.d_hat
+        d_hat = -k * _tanh(self.a * s_d)
+        self.d_hat = d_hat
+        return d_hat
 
     def propagate(self, f: float, g: float, u: float, dt: float) -> None:
         """Integrate (27) over the step with the input held."""
