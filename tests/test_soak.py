@@ -53,11 +53,16 @@ def soak(tmp_path: Path, duration: float, warmup: float = 60.0) -> dict:
             proc.wait()
     assert proc.returncode == 0, err
     metrics = json.loads((tmp_path / "metrics.json").read_text())
-    growth = {}
+    # Growth while the swarm runs: from the first minute to the end of the simulated time
+    # (t counts from processes.json, just before t0 is handed over). After it the plant
+    # writes trace.npz, and numpy's zip writer holds a 16 MiB chunk and zlib's buffers:
+    # end-of-run export, reported apart, not growth of the running loop.
+    growth, growth_with_export = {}, {}
     for name, samples in rss.items():
-        after = [mb for t, mb in samples if t >= warmup]
+        after = [mb for t, mb in samples if warmup <= t <= duration]
         if len(after) >= 2:
             growth[name] = max(after) - after[0]
+            growth_with_export[name] = max(mb for t, mb in samples if t >= warmup) - after[0]
     overrun_share = {
         str(i): o / metrics["steps"]
         for i, o in zip(metrics["agents"], metrics["overruns"], strict=True)
@@ -67,13 +72,15 @@ def soak(tmp_path: Path, duration: float, warmup: float = 60.0) -> dict:
     report = {
         "duration_s": duration,
         "rss_growth_mb_after_warmup": growth,
+        "rss_growth_mb_with_export": growth_with_export,
         "rss_last_mb": {n: s[-1][1] for n, s in rss.items()},
+        "rss_mb": {n: [[round(t, 1), round(mb, 2)] for t, mb in s] for n, s in rss.items()},
         "overrun_share": overrun_share,
         "worst_rms_tracking": metrics["worst_rms_tracking"],
         "diverged": metrics["diverged"],
     }
     (tmp_path / "soak.json").write_text(json.dumps(report, indent=2))
-    print(json.dumps(report, indent=2), file=sys.stderr)
+    print(json.dumps({k: v for k, v in report.items() if k != "rss_mb"}, indent=2), file=sys.stderr)
     return report
 
 
