@@ -5,12 +5,10 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,29 +19,8 @@ from bus.codec import Decoder, encode_meas
 from bus.messages import SeqCounter
 from bus.transport import Bus, make_config
 from sitl.scenario import load
+from tests.helpers import REPO, WAIT, free_endpoint, pid_of, skip_without_fifo, wait_for_agents
 from tools.supervise import RestartPolicy
-
-REPO = Path(__file__).resolve().parents[1]
-WAIT = 120.0  # upper bound on every wait; tests go on as soon as the event happens
-
-
-def free_endpoint() -> str:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
-
-
-def fifo_unavailable() -> str | None:
-    probe = (
-        "from firmware_py.realtime import try_realtime; "
-        "print(try_realtime(priority=1).get('reason', ''))"
-    )
-    done = subprocess.run(
-        [sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, timeout=WAIT
-    )
-    reason = done.stdout.strip()
-    return f"SCHED_FIFO not available ({reason})" if done.returncode or reason else None
-
 
 # -- the policy ---------------------------------------------------------------------------------
 
@@ -232,34 +209,8 @@ def test_a_realtime_agent_whose_measurement_stops_holds_then_outputs_zero(tmp_pa
     assert "holding the last output" in out and "measurement lost, output zero" in out
 
 
-def _pid_of(out: Path, role: str, ident: int) -> int:
-    procs = json.loads((out / "processes.json").read_text())
-    return next(p["pid"] for p in procs if p["role"] == role and p["id"] == ident)
-
-
-def _wait_sim_time(entry: str, t_min: float) -> None:
-    """Block until every agent's health says its simulated time is past ``t_min``."""
-    seen: dict[int, float] = {}
-    done = threading.Event()
-    decoder = Decoder(3, 1)
-
-    def on_health(key: str, payload: bytes) -> None:
-        parsed = keys.parse(key)
-        msg = decoder.decode_health(payload, parsed[1]) if parsed else None
-        if msg is not None:
-            seen[msg.sender] = float(msg.counters.get("t", 0.0))
-            if len(seen) == 4 and min(seen.values()) >= t_min:
-                done.set()
-
-    with Bus(make_config(connect=[entry])) as bus:
-        bus.subscribe(keys.all_agent_health(), on_health)
-        assert done.wait(WAIT), f"agents never reached t = {t_min} s: {seen}"
-
-
 def test_a_killed_realtime_agent_is_restarted_and_the_swarm_reconverges(tmp_path):
-    reason = fifo_unavailable()
-    if reason:
-        pytest.skip(reason)
+    skip_without_fifo()
     entry = free_endpoint()
     # dt = 2 ms keeps the 6 processes inside 2 cores (as tests/test_run.py's realtime test).
     sets = ["sim.dt=0.002", "sim.duration=8.0", "sim.rms_window=[7.0, 8.0]"]
@@ -270,11 +221,11 @@ def test_a_killed_realtime_agent_is_restarted_and_the_swarm_reconverges(tmp_path
         argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
     try:
-        _wait_sim_time(entry, 2.0)
+        wait_for_agents(entry, min_t=2.0)
         # The plant writes plant.json when it ends: a swarm that diverged by itself (CPU-
         # starved realtime loops) before the kill would not test the restart.
         assert not (tmp_path / "plant.json").exists(), "the swarm ended before the kill"
-        victim = _pid_of(tmp_path, "agent", 3)
+        victim = pid_of(tmp_path, "agent", 3)
         os.kill(victim, signal.SIGKILL)
         _, err = proc.communicate(timeout=WAIT)
     finally:
@@ -283,7 +234,7 @@ def test_a_killed_realtime_agent_is_restarted_and_the_swarm_reconverges(tmp_path
             proc.wait()
     assert proc.returncode == 0, err
     assert f"agent 3 (pid {victim}) was killed by SIGKILL; restarted as pid" in err
-    new_pid = _pid_of(tmp_path, "agent", 3)
+    new_pid = pid_of(tmp_path, "agent", 3)
     assert new_pid != victim
     procs = json.loads((tmp_path / "processes.json").read_text())
     assert next(p["restarts"] for p in procs if p["role"] == "agent" and p["id"] == 3) == 1
