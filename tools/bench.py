@@ -993,42 +993,7 @@ def bench_bare_zenoh(sizes: Sizes) -> dict[str, Any]:
     }
 
 
-# -- codec: the project's hot path vs an optimised variant ------------------------------------
-
-_PACKER: Any = None
-
-
-def encode_state_variant(
-    sender: int,
-    seq: int,
-    stamp: float,
-    step: int,
-    x: list[float],
-    nu: list[float],
-    v: list[float] | None = None,
-) -> bytes:
-    """Byte-identical to ``bus.codec.encode_state``, measured as the suggested change: one
-    reused ``msgpack.Packer`` instead of ``packb`` (which builds a Packer per call), and
-    no copy of a vector that already is a list of floats."""
-    global _PACKER
-    if _PACKER is None:
-        import msgpack
-
-        _PACKER = msgpack.Packer(autoreset=True)
-    msg = [1, "state", sender, seq, float(stamp), step, _as_floats(x), _as_floats(nu)]
-    if v:
-        msg.append(_as_floats(v))
-    return _PACKER.pack(msg)
-
-
-_FLOAT_ONLY = {float}
-
-
-def _as_floats(values: Any) -> list[float]:
-    if type(values) is list and set(map(type, values)) == _FLOAT_ONLY:
-        return values
-    tolist = getattr(values, "tolist", None)
-    return list(map(float, tolist() if tolist is not None else values))
+# -- codec ------------------------------------------------------------------------------------
 
 
 def bench_codec(repeat: int = 5, number: int = 20_000) -> dict[str, Any]:
@@ -1040,18 +1005,11 @@ def bench_codec(repeat: int = 5, number: int = 20_000) -> dict[str, Any]:
 
     x, nu, v = state_vectors(3, 1)
     payload = encode_state(2, 1, 0.5, 1, x, nu, v)
-    if encode_state_variant(2, 1, 0.5, 1, x, nu, v) != payload:
-        raise RuntimeError("encode_state_variant is not byte-identical to encode_state")
     decoder = Decoder(3, 1)
     cases = {
         "encode_state_us": lambda: encode_state(2, 1, 0.5, 1, x, nu, v),
-        "encode_state_variant_us": lambda: encode_state_variant(2, 1, 0.5, 1, x, nu, v),
         "parse_state_v_us": lambda: decoder.parse_state_v(payload, 2),
     }
-    from bus.messages import KIND_STATE, SCHEMA_VERSION
-
-    if (SCHEMA_VERSION, KIND_STATE) != (1, "state"):
-        raise RuntimeError("encode_state_variant is out of date with bus.messages")
     out: dict[str, Any] = {"payload_bytes": len(payload)}
     best = dict.fromkeys(cases, math.inf)
     for _ in range(repeat):  # interleaved, so load changes hit every case alike
