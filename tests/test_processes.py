@@ -6,7 +6,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -16,6 +15,7 @@ import pytest
 from bus.transport import Bus, make_config
 from sitl.scenario import load
 from sitl.simulator import InProcessSimulator
+from tests.helpers import free_endpoint
 from tools.processes import (
     EXIT_PEER_GONE,
     EXIT_STOPPED,
@@ -29,12 +29,6 @@ from tools.processes import (
 REPO = Path(__file__).resolve().parents[1]
 WAIT = 60.0  # upper bound on every wait; tests finish as soon as the event happens
 SHORT = ["--set", "sim.duration=0.5", "--set", "sim.rms_window=[0.25, 0.5]"]
-
-
-def free_endpoint() -> str:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
 
 
 def parse(argv: list[str]) -> argparse.Namespace:

@@ -12,13 +12,12 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import stat
 import subprocess
 import sys
 import threading
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
+from functools import partial
 from pathlib import Path
 
 import pytest
@@ -36,6 +35,7 @@ from bus.security import (
     secure_config_entries,
     warn_if_insecure,
 )
+from tests import helpers
 from tools import certs
 from tools.certs import CertsError, make_certs
 
@@ -43,23 +43,9 @@ REPO = Path(__file__).resolve().parents[1]
 NS = "swarm"
 AGENTS = [1, 2, 3]
 WAIT = 20.0  # generous upper bound on every wait; tests pass as soon as the event happens
+wait_until = partial(helpers.wait_until, timeout=WAIT)
 REFUSED_CONNECT_MS = 1500  # how long a refused client keeps trying before zenoh.open gives up
 ALL_NAMES = [*(f"agent-{i}" for i in AGENTS), "plant", "leader", "recorder", "router"]
-
-
-def wait_until(predicate: Callable[[], bool], timeout: float = WAIT) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
-
-
-def free_tls_endpoint() -> str:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tls/127.0.0.1:{sock.getsockname()[1]}"
 
 
 class Inbox:
@@ -126,7 +112,7 @@ def client_config(
 
 def open_hub(certs_dir: Path, acl: bool = True) -> tuple[zenoh.Session, str]:
     for _ in range(5):  # the free port may be taken between probe and bind
-        endpoint = free_tls_endpoint()
+        endpoint = helpers.free_endpoint("tls")
         try:
             return zenoh.open(hub_config(certs_dir, endpoint, acl)), endpoint
         except zenoh.ZError:

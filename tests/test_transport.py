@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import threading
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import pytest
@@ -18,24 +18,12 @@ from bus import keys
 from bus.codec import encode_state
 from bus.neighbours import NeighbourTable
 from bus.transport import Bus, make_config
+from tests import helpers
+from tests.helpers import free_endpoint
 
 REPO = Path(__file__).resolve().parents[1]
 WAIT = 20.0  # generous upper bound on every wait; tests pass as soon as the event happens
-
-
-def free_endpoint() -> str:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
-
-
-def wait_until(predicate: Callable[[], bool], timeout: float = WAIT) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
+wait_until = partial(helpers.wait_until, timeout=WAIT)
 
 
 def publish_until(publisher, payload: Callable[[int], bytes], done: Callable[[], bool]) -> bool:

@@ -28,6 +28,7 @@ from firmware_py.realtime import restore_scheduling, try_realtime
 from sitl.scenario import load
 from sitl.vehicle import VehicleSim
 from sitl.vehicle_dynamics import ControllerGains
+from tests.helpers import free_endpoint
 from tools.vehicles import (
     FLYING,
     LAW_HOLD,
@@ -106,12 +107,6 @@ def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 @pytest.fixture
