@@ -91,7 +91,10 @@ class AgentController:
         law_cls = BarrierConsensusLaw if self.barrier else LinearConsensusLaw
         self.laws = [law_cls(params, self.neighbour_weights, b, dt, axis=a) for a in range(m)]
         k2, w2, p2, k02 = params.K[1], params.omega[1], params.p[1], params.K0[1]
-        self.dobs = [DisturbanceObserver(k2, w2, p2, k02, params.a, sd0[a]) for a in range(m)]
+        k_max = 2.0 / (params.a * dt)  # as the law's gain (BarrierConsensusLaw)
+        self.dobs = [
+            DisturbanceObserver(k2, w2, p2, k02, params.a, sd0[a], k_max) for a in range(m)
+        ]
         self.observers: list[CascadedHighGainObserver | PlainHighGainObserver] = []
         if measurement == "output":
             for _ in range(m):

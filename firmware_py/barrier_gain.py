@@ -104,7 +104,10 @@ class BarrierAdaptiveGain:
             crossed = self._started and (sigma == 0.0 or (sigma > 0.0) != (self._last_sigma > 0.0))
             if (crossed and mag < omega) or (self._started and mag <= self.entry_band * omega):
                 self.phase = BARRIER
-                self.gain = omega * self.p / (omega - mag)
+                # Capped on entry too: a crossing can land next to the wall.
+                k = omega * self.p / (omega - mag)
+                k_max = self.k_max
+                self.gain = k if k < k_max else k_max
             elif crossed:
                 # Sampled sigma jumped across zero and over the whole barrier band:
                 # the gain is already more than enough; growing it further only

@@ -24,10 +24,20 @@ class DisturbanceObserver:
     __slots__ = ("a", "gain", "phi", "s_d", "d_hat", "_sd0")
 
     def __init__(
-        self, rate: float, omega: float, p: float, k0: float, a: float, s_d0: float = 0.0
+        self,
+        rate: float,
+        omega: float,
+        p: float,
+        k0: float,
+        a: float,
+        s_d0: float = 0.0,
+        k_max: float = float("inf"),
     ) -> None:
         self.a = float(a)
-        self.gain = BarrierAdaptiveGain(rate, omega, p, k0)
+        # k_max: with d_hat = -K tanh(a s_d), (26)-(27) sampled at dt give
+        # s_d[k+1] = s_d[k] - dt K tanh(a s_d[k]) - dt d: the same loop as u_s of (21),
+        # which overshoots zero every step for K > 2 / (a dt) (barrier_gain.py).
+        self.gain = BarrierAdaptiveGain(rate, omega, p, k0, k_max=k_max)
         self._sd0 = float(s_d0)
         self.phi = 0.0
         self.s_d = 0.0

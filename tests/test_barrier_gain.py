@@ -61,6 +61,22 @@ def test_switches_to_barrier_at_a_zero_crossing_inside_the_band(after):
     assert k == pytest.approx(OMEGA * P / (OMEGA - abs(after)), rel=1e-12)  # (5)
 
 
+@pytest.mark.parametrize("after", [0.0099, -0.00999, 0.009])
+def test_a_crossing_next_to_the_wall_enters_the_barrier_phase_at_most_at_k_max(after):
+    # A crossing that lands next to the wall: (5) is hundreds there, far above the
+    # largest gain the sampled loop stays stable with; entry is capped like the rest
+    # of the barrier phase (the uncapped entry kicked d_hat by ~600 in a real run).
+    k_max = 20.0
+    g = BarrierAdaptiveGain(RATE, OMEGA, P, K0, k_max=k_max)
+    before = -0.5 if after > 0.0 else 0.5
+    g.update(before, DT)
+    g.update(before, DT)
+    k = g.update(after, DT)
+    assert g.phase == BARRIER
+    assert k == min(OMEGA * P / (OMEGA - abs(after)), k_max)
+    assert k == k_max
+
+
 def test_first_sample_never_counts_as_a_crossing():
     g = gain()
     g.update(0.0, DT)  # nothing to cross from yet

@@ -32,6 +32,24 @@ def test_reset_sets_phi_from_s_d0_and_the_first_estimate_uses_k0():
     assert dob.phi == pytest.approx(-0.05) and dob.gain.gain == K0
 
 
+def test_k_max_bounds_the_estimate_when_s_d_lands_next_to_the_barrier():
+    # One sample of x_n off by a period's motion (x_n' dt ~ omega) puts s_d next to
+    # the wall: uncapped, (5) makes |d_hat| hundreds in one step.
+    k_max = 2.0 / (A * DT)
+    for cap, bound in ((math.inf, 100.0), (k_max, k_max)):
+        dob = DisturbanceObserver(RATE, OMEGA, P, K0, A, 0.0, cap)
+        dob.reset(0.0)
+        dob.phi = -0.005  # s_d = -0.005 ...
+        dob.update(0.0, DT)
+        dob.phi = 0.00995  # ... then crosses zero to land next to +omega
+        d_hat = dob.update(0.0, DT)
+        assert dob.gain.phase == BARRIER
+        if cap == math.inf:
+            assert abs(d_hat) > bound  # what the cap is for
+        else:
+            assert abs(d_hat) <= bound
+
+
 def test_propagate_is_27_with_the_input_held():
     dob = observer()
     dob.reset(0.0)
