@@ -1093,7 +1093,12 @@ class AgentProcess(_Part):
         self.fallback_seq = SeqCounter()
         self.zero_u = [0.0] * sc.m
         self.counters.update(
-            {"cmd_invalid_zeroed": 0, "steps_without_meas": 0, "meas_late_steps": 0}
+            {
+                "cmd_invalid_zeroed": 0,
+                "steps_without_meas": 0,
+                "meas_late_steps": 0,
+                "meas_ahead_steps": 0,
+            }
         )
         self.pub_state: Any = None
         self.pub_cmd: Any = None
@@ -1348,6 +1353,8 @@ class AgentProcess(_Part):
             k = k0 + k_loop
             if k >= self.steps:
                 return False
+            if k <= self.step:
+                return True  # done already: an earlier iteration took a meas of this step
             t = k * dt
             for kind, sender, payload in self.inbox.take():
                 if kind == "state":
@@ -1368,6 +1375,16 @@ class AgentProcess(_Part):
                 return k < self.steps - 1
             if node.meas_step < k:
                 c["meas_late_steps"] += 1  # the plant's meas of step k was not in: older one
+            elif node.meas_step > k:
+                # Woken after the plant's next period: sensed at the loop's t, a meas of
+                # k + 1 would put the observer one period behind the plant (s_d off by
+                # x_n' dt, the size of omega: a jump of d_hat). Take the step of the
+                # meas instead, as a loop that had skipped the period would.
+                c["meas_ahead_steps"] += node.meas_step - k
+                k = node.meas_step
+                if k >= self.steps:
+                    return False
+                t = k * dt
             state = node.sense(t, k)
             if k % self.opts.state_every == 0:
                 self.pub_state.put(state)
