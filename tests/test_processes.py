@@ -12,14 +12,19 @@ from pathlib import Path
 
 import pytest
 
+from bus import keys
+from bus.codec import Decoder, encode_meas
 from bus.transport import Bus, make_config
 from sitl.scenario import load
 from sitl.simulator import InProcessSimulator
 from tests.helpers import free_endpoint
+from tools.fastpath import PolledInbox
 from tools.processes import (
     EXIT_PEER_GONE,
     EXIT_STOPPED,
     EXIT_TIMEOUT,
+    AgentProcess,
+    ProcessOptions,
     add_process_args,
     options_from_args,
     parse_t0,
@@ -207,3 +212,39 @@ def test_sigterm_stops_a_process_cleanly_and_its_token_goes_away():
         assert proc.returncode == EXIT_STOPPED, err
         assert "stopped by SIGTERM" in err
         assert watcher.wait_gone("leader", 0, WAIT)
+
+
+def test_a_realtime_agent_step_that_finds_a_meas_of_a_later_step_senses_at_that_step():
+    # A loop that wakes after the plant's next period finds the meas of k + 1 at step k.
+    # Sensed at k, the observer's phi (integrated to k) meets x_n of k + 1; the step
+    # moves to the meas's step instead, and the loop's own iteration for it does nothing.
+    sc = load("paper_case1")
+    agent = AgentProcess(sc, 3, ProcessOptions(mode="realtime"))
+    x = list(sc.agent_spec(3).x0)
+    with Bus(make_config(listen=[free_endpoint()])) as bus:
+        agent.subscribe(bus)
+        cmds = PolledInbox(100)
+        cmds.add(bus, keys.plant_cmd(agent.ns, 3), "cmd", 3)
+        decoder = Decoder(sc.n, sc.m)
+
+        def published() -> list[int]:  # steps of the cmds this session saw
+            return [decoder.parse_cmd(p, 3)[2] for _, _, p in cmds.take(timeout=0.5)]
+
+        agent.inbox.put("meas", 3, encode_meas(3, 1, 4 * sc.dt, 4, x))
+        assert agent.realtime_step(4) is True
+        assert agent.step == 4 and agent.counters["meas_ahead_steps"] == 0
+        assert published() == [4]
+
+        agent.inbox.put("meas", 3, encode_meas(3, 2, 6 * sc.dt, 6, x))
+        assert agent.realtime_step(5) is True  # the loop is at 5, the plant already at 6
+        assert agent.step == 6 and agent.counters["meas_ahead_steps"] == 1
+        assert agent.counters["meas_late_steps"] == 0
+        assert published() == [6]
+
+        assert agent.realtime_step(6) is True  # done already: nothing sensed, nothing sent
+        assert agent.step == 6 and published() == []
+
+        agent.inbox.put("meas", 3, encode_meas(3, 3, 7 * sc.dt, 7, x))
+        assert agent.realtime_step(7) is True
+        assert agent.step == 7 and published() == [7]
+        assert agent.counters["meas_ahead_steps"] == 1

@@ -1342,7 +1342,7 @@ class AgentProcess(_Part):
     def run_realtime(self, bus: Bus, t0_ns: int, clock: Callable[[], int]) -> int:
         phase_ns = round(self.opts.phase_s * 1e9)
         loop, k0, start_ns = self.start_realtime(t0_ns, phase_ns, clock)
-        node, dt, c = self.node, self.dt, self.counters
+        node = self.node
         node.set_stamp_window(self.opts.stamp_window)  # one clock: inputs stamped near now
         if k0 > 0:
             # Joining a running swarm (a restart): clean state, then the rejoin trajectory
@@ -1350,48 +1350,7 @@ class AgentProcess(_Part):
             node.controller.reset()
 
         def step(k_loop: int, _deadline: float) -> bool:
-            k = k0 + k_loop
-            if k >= self.steps:
-                return False
-            if k <= self.step:
-                return True  # done already: an earlier iteration took a meas of this step
-            t = k * dt
-            for kind, sender, payload in self.inbox.take():
-                if kind == "state":
-                    node.receive_state(sender, payload, t)
-                elif kind == "meas":
-                    node.receive_meas(payload, t)
-                else:
-                    node.receive_ref(payload, t)
-            node.deliver(t)
-            if node.meas_step < 0:
-                c["steps_without_meas"] += 1  # nothing to sense yet: publish nothing
-                return True
-            if not node.measurement_fresh(t):
-                # No state from old data; the cmd holds the last output, then zero.
-                self.pub_cmd.put(self._realtime_cmd(node.act_without_measurement(t, k), t, k))
-                self.step = k
-                self._maybe_health(k)
-                return k < self.steps - 1
-            if node.meas_step < k:
-                c["meas_late_steps"] += 1  # the plant's meas of step k was not in: older one
-            elif node.meas_step > k:
-                # Woken after the plant's next period: sensed at the loop's t, a meas of
-                # k + 1 would put the observer one period behind the plant (s_d off by
-                # x_n' dt, the size of omega: a jump of d_hat). Take the step of the
-                # meas instead, as a loop that had skipped the period would.
-                c["meas_ahead_steps"] += node.meas_step - k
-                k = node.meas_step
-                if k >= self.steps:
-                    return False
-                t = k * dt
-            state = node.sense(t, k)
-            if k % self.opts.state_every == 0:
-                self.pub_state.put(state)
-            self.pub_cmd.put(self._realtime_cmd(node.act(t, k), t, k))
-            self.step = k
-            self._maybe_health(k)
-            return k < self.steps - 1
+            return self.realtime_step(k0 + k_loop)
 
         loop.run(step, stop=self.stop.event, start_ns=start_ns)
         # The loop ends at the last step (which an overrun may have skipped) or on a stop.
@@ -1399,6 +1358,51 @@ class AgentProcess(_Part):
             return self._stopped_or(EXIT_STOPPED, f"stopped at step {self.step}")
         self.exit_reason = "done"
         return EXIT_OK
+
+    def realtime_step(self, k: int) -> bool:
+        """One period of the real-time loop at loop step ``k``; False after the last step."""
+        node, dt, c = self.node, self.dt, self.counters
+        if k >= self.steps:
+            return False
+        if k <= self.step:
+            return True  # done already: an earlier iteration took a meas of this step
+        t = k * dt
+        for kind, sender, payload in self.inbox.take():
+            if kind == "state":
+                node.receive_state(sender, payload, t)
+            elif kind == "meas":
+                node.receive_meas(payload, t)
+            else:
+                node.receive_ref(payload, t)
+        node.deliver(t)
+        if node.meas_step < 0:
+            c["steps_without_meas"] += 1  # nothing to sense yet: publish nothing
+            return True
+        if not node.measurement_fresh(t):
+            # No state from old data; the cmd holds the last output, then zero.
+            self.pub_cmd.put(self._realtime_cmd(node.act_without_measurement(t, k), t, k))
+            self.step = k
+            self._maybe_health(k)
+            return k < self.steps - 1
+        if node.meas_step < k:
+            c["meas_late_steps"] += 1  # the plant's meas of step k was not in: older one
+        elif node.meas_step > k:
+            # Woken after the plant's next period: sensed at the loop's t, a meas of
+            # k + 1 would put the observer one period behind the plant (s_d off by
+            # x_n' dt, the size of omega: a jump of d_hat). Take the step of the
+            # meas instead, as a loop that had skipped the period would.
+            c["meas_ahead_steps"] += node.meas_step - k
+            k = node.meas_step
+            if k >= self.steps:
+                return False
+            t = k * dt
+        state = node.sense(t, k)
+        if k % self.opts.state_every == 0:
+            self.pub_state.put(state)
+        self.pub_cmd.put(self._realtime_cmd(node.act(t, k), t, k))
+        self.step = k
+        self._maybe_health(k)
+        return k < self.steps - 1
 
     # -- health ----------------------------------------------------------------------------
 
