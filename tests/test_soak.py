@@ -53,6 +53,8 @@ def soak(tmp_path: Path, duration: float, warmup: float = 60.0) -> dict:
                     info = psutil.Process(p["pid"]).memory_info()
                 except psutil.Error:
                     continue
+                if info.rss == 0:
+                    continue  # exited, not yet reaped: no memory to sample
                 # Linux: shared = RssFile + RssShmem, so rss - shared is RssAnon.
                 anon = info.rss - getattr(info, "shared", 0)
                 rss.setdefault(name, []).append((now, info.rss / 2**20, anon / 2**20))
