@@ -13,7 +13,8 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import psutil
@@ -101,14 +102,22 @@ def swarm_run(out: Path, *argv: str, scenario: str = "paper_case1") -> subproces
     return swarm("run", scenario, "--out", str(out), *argv)
 
 
-def wait_done(proc: subprocess.Popen, timeout: float = WAIT) -> tuple[str, str]:
-    """(stdout, stderr) once ``proc`` exits; killed (and reaped) if it outlives ``timeout``."""
+@contextmanager
+def reaped(proc: subprocess.Popen) -> Iterator[subprocess.Popen]:
+    """``with reaped(proc):`` - ``proc`` is killed and reaped if still running at the end,
+    so a failing assertion never leaves a swarm behind."""
     try:
-        return proc.communicate(timeout=timeout)
+        yield proc
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def wait_done(proc: subprocess.Popen, timeout: float = WAIT) -> tuple[str, str]:
+    """(stdout, stderr) once ``proc`` exits; killed (and reaped) if it outlives ``timeout``."""
+    with reaped(proc):
+        return proc.communicate(timeout=timeout)
 
 
 def processes(out: Path) -> list[dict]:

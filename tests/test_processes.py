@@ -10,20 +10,22 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bus import keys
-from bus.codec import Decoder, encode_meas
+from bus.codec import Decoder, encode_cmd, encode_meas
 from bus.transport import Bus, make_config
 from sitl.scenario import load
 from sitl.simulator import InProcessSimulator
-from tests.helpers import free_endpoint
+from tests.helpers import free_endpoint, reaped
 from tools.fastpath import PolledInbox
 from tools.processes import (
     EXIT_PEER_GONE,
     EXIT_STOPPED,
     EXIT_TIMEOUT,
     AgentProcess,
+    PlantProcess,
     ProcessOptions,
     add_process_args,
     options_from_args,
@@ -201,14 +203,10 @@ def test_sigterm_stops_a_process_cleanly_and_its_token_goes_away():
         proc = spawn(
             "leader", "paper_case1", *SHORT, "--connect", entry, "--startup-timeout", "600"
         )
-        try:
+        with reaped(proc):
             assert watcher.wait_alive("leader", 0, WAIT)
             os.kill(proc.pid, signal.SIGTERM)
             _, err = proc.communicate(timeout=WAIT)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
         assert proc.returncode == EXIT_STOPPED, err
         assert "stopped by SIGTERM" in err
         assert watcher.wait_gone("leader", 0, WAIT)
@@ -248,3 +246,34 @@ def test_a_realtime_agent_step_that_finds_a_meas_of_a_later_step_senses_at_that_
         assert agent.realtime_step(7) is True
         assert agent.step == 7 and published() == [7]
         assert agent.counters["meas_ahead_steps"] == 1
+
+
+def test_a_plant_that_wakes_late_brakes_a_silent_vehicle_period_by_period():
+    # A stall of the plant itself (170 ms in an hour-long run) leaves it many periods to
+    # integrate at once. Past the vehicle timeout each period gets the failsafe's brake for
+    # its own state; computed once and held over the catch-up, the brake (a high-gain state
+    # feedback run open loop) threw all four vehicles away in that run.
+    sc = load("paper_case1")
+    plant = PlantProcess(sc, ProcessOptions(mode="realtime"))
+    x_run = [-1.1655, 3.2507, 4.6619]  # the state of that run when the plant stalled
+    u_run = {1: -16.72, 2: -4.664, 3: -4.138, 4: -2.735}  # its agents' last commands
+    timeout = plant.failsafe.timeout_steps
+    stall = timeout + 70
+    with Bus(make_config(listen=[free_endpoint()])) as bus:
+        plant.subscribe(bus)
+        for x in plant.plant.x:
+            x[:] = x_run
+        plant._record_state(0)
+        plant.step = 0
+        for i, u in u_run.items():
+            plant.inbox.put("cmd", i, encode_cmd(i, 1, 0.0, 0, [u]))
+        assert plant.realtime_step(1)
+        assert plant.realtime_step(1 + stall)  # every period of the stall at once
+    assert not plant.diverged and plant.step == 1 + stall
+    assert plant.failsafe.events == len(u_run)
+    u = plant.trace.u[: 1 + stall, :, 0]
+    assert (u[: timeout + 1] == u[0]).all()  # the last command, held up to the timeout
+    braking = u[timeout + 2 : 1 + stall]
+    assert (np.diff(braking, axis=0) != 0).all()  # then a brake that follows the state
+    x = np.array(plant.plant.x)
+    assert np.abs(x[:, 1:]).max() < np.abs(np.array(x_run[1:])).max()  # slowed down

@@ -830,29 +830,7 @@ class PlantProcess(_Part):
         wall0 = time.perf_counter()
 
         def step(k_loop: int, _deadline: float) -> bool:
-            k = min(k0 + k_loop, self.steps)
-            for _kind, i, payload in self.inbox.take():
-                cmd_step = self._take_cmd(i, payload, k * self.dt)
-                if cmd_step is not None and cmd_step < k - 1:
-                    self.counters["cmd_late_steps"] += k - 1 - cmd_step
-            for q in self.failsafe.apply(k, self.last_cmd_step, self.plant.x, self.u):
-                log.warning(
-                    "plant: no cmd from agent %d for %d steps (t = %.3f s): vehicle failsafe "
-                    "(brake to rest) until its cmds return",
-                    self.ids[q],
-                    k - self.last_cmd_step[q],
-                    k * self.dt,
-                )
-            # Integrate every period since the last one (several after a late wake-up),
-            # each with the latest command of each agent held.
-            while self.step < k:
-                if not self._integrate(self.step):
-                    return False
-                self._record_state(self.step)
-            if k >= self.steps:
-                return False
-            self._publish_meas(k)
-            return True
+            return self.realtime_step(k0 + k_loop)
 
         loop.run(step, stop=self.stop.event, start_ns=start_ns)
         self.wall_s = time.perf_counter() - wall0
@@ -864,6 +842,36 @@ class PlantProcess(_Part):
         self.trace.steps_done = self.steps
         self.exit_reason = "done"
         return EXIT_OK
+
+    def realtime_step(self, k: int) -> bool:
+        """Integrate up to loop step ``k`` and publish its meas; False once done or diverged."""
+        k = min(k, self.steps)
+        for _kind, i, payload in self.inbox.take():
+            cmd_step = self._take_cmd(i, payload, k * self.dt)
+            if cmd_step is not None and cmd_step < k - 1:
+                self.counters["cmd_late_steps"] += k - 1 - cmd_step
+        # Integrate every period since the last one (several after a late wake-up), each
+        # with the latest command of each agent held - or, once an agent has been silent
+        # for the vehicle's timeout, with the failsafe's brake for *that* period's state.
+        # (Computed once before a long catch-up and held, the brake is a high-gain state
+        # feedback run open loop: a 170 ms stall of the plant threw a swarm away that way.)
+        while self.step < k:
+            j = self.step
+            for q in self.failsafe.apply(j, self.last_cmd_step, self.plant.x, self.u):
+                log.warning(
+                    "plant: no cmd from agent %d for %d steps (t = %.3f s): vehicle failsafe "
+                    "(brake to rest) until its cmds return",
+                    self.ids[q],
+                    j - self.last_cmd_step[q],
+                    j * self.dt,
+                )
+            if not self._integrate(j):
+                return False
+            self._record_state(self.step)
+        if k >= self.steps:
+            return False
+        self._publish_meas(k)
+        return True
 
     def report(self) -> dict[str, Any]:
         out = super().report()
