@@ -30,6 +30,7 @@ from tests.helpers import (
     WAIT,
     assert_same_numbers,
     free_endpoint,
+    reaped,
     sets,
     skip_without_fifo,
     swarm_run,
@@ -190,7 +191,7 @@ def test_hostile_messages_at_a_running_lockstep_agent_are_counted_and_change_not
     proc = swarm_run(tmp_path, "--listen", entry, "--no-record", "--quiet", *sets(overrides))
     sent: dict[str, int] = dict.fromkeys(KINDS, 0)
     defects: set[str] = set()
-    try:
+    with reaped(proc):
         # Past the first steps: a replay of step 0 is then an old message, not the present.
         wait_for_agents(entry, min_step=10)
         with Bus(make_config(connect=[entry])) as bus:
@@ -213,10 +214,6 @@ def test_hostile_messages_at_a_running_lockstep_agent_are_counted_and_change_not
 
             publish()
         _, err = wait_done(proc)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     assert proc.returncode == 0, err
     assert defects == set(DEFECTS)
     got = json.loads((tmp_path / "metrics.json").read_text())
@@ -287,7 +284,7 @@ def test_a_non_finite_step_in_a_running_agent_is_caught_and_the_agent_recovers(t
         if msg is not None:
             sim_t[0] = float(msg.counters.get("t", 0.0))
 
-    try:
+    with reaped(proc):
         with Bus(make_config(connect=[entry])) as bus:
             bus.subscribe(keys.agent_health("swarm", 3), on_health)
             meas = bus.publisher(keys.plant_meas("swarm", 3), latest_value=False)
@@ -305,10 +302,6 @@ def test_a_non_finite_step_in_a_running_agent_is_caught_and_the_agent_recovers(t
                 meas.put(encode_meas(3, seq, stamp, step, [1e7, 0.0, 0.0]))
                 time.sleep(0.3)
         _, err = wait_done(proc)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     assert proc.returncode == 0, err
     got = json.loads((tmp_path / "metrics.json").read_text())
     agent3 = got["per_agent"]["3"]

@@ -19,7 +19,15 @@ from bus.codec import Decoder, encode_meas
 from bus.messages import SeqCounter
 from bus.transport import Bus, make_config
 from sitl.scenario import load
-from tests.helpers import REPO, WAIT, free_endpoint, pid_of, skip_without_fifo, wait_for_agents
+from tests.helpers import (
+    REPO,
+    WAIT,
+    free_endpoint,
+    pid_of,
+    reaped,
+    skip_without_fifo,
+    wait_for_agents,
+)
 from tools.supervise import RestartPolicy
 
 # -- the policy ---------------------------------------------------------------------------------
@@ -174,7 +182,7 @@ def test_a_realtime_agent_whose_measurement_stops_holds_then_outputs_zero(tmp_pa
         proc = subprocess.Popen(
             argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
         )
-        try:
+        with reaped(proc):
             seq = SeqCounter()
             # Be its plant on the swarm clock until it has answered 50 of them, then go silent.
             k = stop_at = 0
@@ -189,10 +197,6 @@ def test_a_realtime_agent_whose_measurement_stops_holds_then_outputs_zero(tmp_pa
                     stop_at = k + 1
                     break
             out, _ = proc.communicate(timeout=WAIT)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
     assert proc.returncode == 0, out
     with lock:
         after = [u for step, u in sorted(cmds) if step >= stop_at]
@@ -220,7 +224,7 @@ def test_a_killed_realtime_agent_is_restarted_and_the_swarm_reconverges(tmp_path
     proc = subprocess.Popen(
         argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
-    try:
+    with reaped(proc):
         wait_for_agents(entry, min_t=2.0)
         # The plant writes plant.json when it ends: a swarm that diverged by itself (CPU-
         # starved realtime loops) before the kill would not test the restart.
@@ -228,10 +232,6 @@ def test_a_killed_realtime_agent_is_restarted_and_the_swarm_reconverges(tmp_path
         victim = pid_of(tmp_path, "agent", 3)
         os.kill(victim, signal.SIGKILL)
         _, err = proc.communicate(timeout=WAIT)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     assert proc.returncode == 0, err
     assert f"agent 3 (pid {victim}) was killed by SIGKILL; restarted as pid" in err
     new_pid = pid_of(tmp_path, "agent", 3)

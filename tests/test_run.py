@@ -27,6 +27,7 @@ from tests.helpers import (
     free_endpoint,
     pid_of,
     processes,
+    reaped,
     sets,
     short,
     skip_without_fifo,
@@ -120,15 +121,12 @@ def test_realtime_swarm_converges(tmp_path):
 def test_a_killed_agent_stops_the_run_naming_it_and_leaves_no_process(tmp_path):
     entry = free_endpoint()
     proc = swarm_run(tmp_path, "--listen", entry, "--no-record", *sets(short(30.0)), "--quiet")
-    try:
+    with reaped(proc):
         wait_for_agents(entry)
         procs = processes(tmp_path)
         agent3 = pid_of(tmp_path, "agent", 3)
         os.kill(agent3, signal.SIGKILL)
         _, err = wait_done(proc)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
     assert proc.returncode != 0
     assert f"agent 3 (pid {agent3}) was killed by SIGKILL" in err
     assert_all_gone([p["pid"] for p in procs])
@@ -138,14 +136,11 @@ def test_a_killed_agent_stops_the_run_naming_it_and_leaves_no_process(tmp_path):
 def test_ctrl_c_stops_every_part(tmp_path):
     entry = free_endpoint()
     proc = swarm_run(tmp_path, "--listen", entry, "--no-record", *sets(short(30.0)), "--quiet")
-    try:
+    with reaped(proc):
         wait_for_agents(entry)
         procs = processes(tmp_path)
         proc.send_signal(signal.SIGINT)
         _, err = wait_done(proc)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
     assert proc.returncode == 130, err
     assert "stopping every part" in err
     assert_all_gone([p["pid"] for p in procs])

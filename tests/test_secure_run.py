@@ -22,6 +22,7 @@ from tests.helpers import (
     WAIT,
     assert_same_numbers,
     free_endpoint,
+    reaped,
     sets,
     short,
     swarm,
@@ -148,7 +149,7 @@ def test_secure_swarm_refuses_outsiders_and_holds_agent3_to_its_keys(
         endpoint, "--no-record", "--quiet", *sets(overrides),
     )  # fmt: skip
     seen = Seen()
-    try:
+    with reaped(proc):
         observer = open_when_up(lambda: client_config(certs, "recorder", None, endpoint), proc)
         with observer:
             observer.declare_subscriber("swarm/**", seen)
@@ -177,10 +178,6 @@ def test_secure_swarm_refuses_outsiders_and_holds_agent3_to_its_keys(
                 )
                 assert refused(foreign)
                 _, err = wait_done(proc)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     assert proc.returncode == 0, err
     assert forging.sent[0] > 0
     # The observer heard the swarm (real states of agent 2, the leader's refs) and the
@@ -223,17 +220,13 @@ def test_secure_run_records_every_agent_and_a_recorder_certificate_puts_nothing(
         "run", "paper_case1", "--out", str(tmp_path), "--secure", str(certs), "--listen",
         endpoint, "--quiet", *sets(overrides),
     )  # fmt: skip
-    try:
+    with reaped(proc):
         # A second holder of the recorder's certificate tries to speak for agent 2 and the
         # leader: the hub lets a recorder read everything and put nothing.
         rogue = open_when_up(lambda: client_config(certs, "recorder", None, endpoint), proc)
         with rogue, Forging(rogue) as forging:
             assert link_identities(rogue) == ["router"]
             _, err = wait_done(proc)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     assert proc.returncode == 0, err
     assert "not recording" not in err
     assert forging.sent[0] > 0

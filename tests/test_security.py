@@ -545,7 +545,7 @@ def test_an_agent_in_its_own_process_is_held_to_its_keys(certs_dir: Path, hub):
             text=True,
             env=env,
         )
-        try:
+        with helpers.reaped(proc):
 
             def put(key: str) -> bool:
                 proc.stdin.write(key + "\n")
@@ -562,7 +562,3 @@ def test_an_agent_in_its_own_process_is_held_to_its_keys(certs_dir: Path, hub):
             assert not box.has("swarm/agent/1/state")
             proc.stdin.close()
             assert proc.wait(timeout=WAIT) == 0
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()

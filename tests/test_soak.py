@@ -22,7 +22,15 @@ from pathlib import Path
 import psutil
 import pytest
 
-from tests.helpers import free_endpoint, processes, sets, skip_without_fifo, swarm_run, wait_done
+from tests.helpers import (
+    free_endpoint,
+    processes,
+    reaped,
+    sets,
+    skip_without_fifo,
+    swarm_run,
+    wait_done,
+)
 
 GROWTH_LIMIT_MB = 5.0
 OVERRUN_LIMIT = 0.01
@@ -38,7 +46,7 @@ def soak(tmp_path: Path, duration: float, warmup: float = 60.0) -> dict:
     )
     rss: dict[str, list[tuple[float, float, float]]] = {}  # (t, total MB, anonymous MB)
     started = None
-    try:
+    with reaped(proc):
         while proc.poll() is None:
             time.sleep(SAMPLE_S)
             try:
@@ -59,10 +67,6 @@ def soak(tmp_path: Path, duration: float, warmup: float = 60.0) -> dict:
                 anon = info.rss - getattr(info, "shared", 0)
                 rss.setdefault(name, []).append((now, info.rss / 2**20, anon / 2**20))
         _, err = wait_done(proc)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     assert proc.returncode == 0, err
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     # Growth while the swarm runs: from the first minute to the end of the simulated time

@@ -19,6 +19,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 import bus.mavlink_adapter  # noqa: F401 - selects MAVLink 2 before pymavlink loads a dialect
 from bus.mavlink_adapter import ARDUPILOT_MODES, PX4_MODES, mode_name
 from sitl.vehicle import VehicleSim
+from tests.helpers import reaped
 
 HOME = (47.397742, 8.545594, 488.0)
 REPO = Path(__file__).resolve().parents[1]
@@ -344,7 +345,7 @@ def test_cli_process_reports_its_connection_and_exits_on_sigterm() -> None:
         stderr=subprocess.PIPE,
         text=True,
     )
-    try:
+    with reaped(proc):
         line = json.loads(proc.stdout.readline())
         assert line["event"] == "listening" and line["autopilot"] == "ardupilot"
         client = Client(line["conn"])
@@ -357,7 +358,3 @@ def test_cli_process_reports_its_connection_and_exits_on_sigterm() -> None:
             client.close()
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=10.0) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
