@@ -16,6 +16,7 @@ leader tables), with an in-memory hand-over instead of Zenoh. One step k:
 from __future__ import annotations
 
 import time
+from array import array
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -138,9 +139,10 @@ class InProcessSimulator:
         controllers = [node.controller for node in node_list]
         listeners = [[nodes[j] for j in self.listeners[i]] for i in ids]
         hears_leader = [node.hears_leader for node in node_list]
-        # Rows are collected in lists and turned into arrays once (numpy item
-        # assignment per step costs more than the step itself).
-        rec_x, rec_xh, rec_y0, rec_u, rec_d, rec_dh = [], [], [], [], [], []
+        # Rows are appended to flat C arrays and viewed as numpy once at the end: numpy
+        # item assignment per step costs more than the step itself, and lists of lists
+        # would keep ~2 kB of float objects alive per step (more memory, slower long runs).
+        rec_x, rec_xh, rec_y0, rec_u, rec_d, rec_dh = (array("d") for _ in range(6))
         parse_cmd = self.cmd_decoder.parse_cmd
         diverged = False
         # isfinite(v) and |v| < bound, in C: bound.__gt__(nan) is False.
@@ -151,8 +153,8 @@ class InProcessSimulator:
         for k in range(steps):
             t = k * dt
             self.leader.derivatives(t, ref)
-            rec_y0.append(list(ref))
-            rec_x.append(row_x)
+            rec_y0.extend(ref)
+            rec_x.extend(row_x)
             ref_payload = encode_ref(k + 1, t, k, ref)
             for q, node in enumerate(node_list):
                 if hears_leader[q]:  # b_i = 0: the reference is not this agent's input
@@ -167,23 +169,20 @@ class InProcessSimulator:
             for node in node_list:
                 node.deliver(t)
             # Phase 2.
-            row_xh, row_u, row_dh = [], [], []
             for q, node in enumerate(node_list):
                 fields = parse_cmd(node.act(t, k), ids[q])
                 # A rejected (e.g. non-finite) command never reaches the plant.
                 u_applied[q][:] = zero_u if fields is None else fields[3]
                 c = controllers[q]
-                row_xh.extend(c.state)
-                row_u.extend(u_applied[q])
-                row_dh.extend(c.d_hat)
-            rec_xh.append(row_xh)
-            rec_u.append(row_u)
-            rec_dh.append(row_dh)
+                rec_xh.extend(c.state)
+                rec_u.extend(u_applied[q])
+                rec_dh.extend(c.d_hat)
             try:
                 plant.step(t, u_applied, dt)
             except (OverflowError, ValueError, ZeroDivisionError):
                 diverged = True
-            rec_d.append([v for d in plant.d_last for v in d])
+            for d in plant.d_last:
+                rec_d.extend(d)
             if diverged:
                 break
             row_x = [v for x in plant.x for v in x]  # also the next step's record
@@ -192,20 +191,20 @@ class InProcessSimulator:
                 break
             if progress is not None and k % report_every == 0:
                 progress(k, steps)
-        done = len(rec_u)
+        done = len(rec_u) // (N * m)
         if not diverged:
             t = steps * dt
-            rec_y0.append(list(self.leader.derivatives(t, ref)))
-            rec_x.append([v for x in plant.x for v in x])
+            rec_y0.extend(self.leader.derivatives(t, ref))
+            rec_x.extend([v for x in plant.x for v in x])
         with np.errstate(all="ignore"):
-            rows = len(rec_x)
-            tr.x[:rows] = np.array(rec_x, dtype=float).reshape(rows, N, m * n)
-            tr.y0[:rows] = np.array(rec_y0, dtype=float)
+            rows = len(rec_x) // (N * m * n)
+            tr.x[:rows] = np.frombuffer(rec_x, dtype=float).reshape(rows, N, m * n)
+            tr.y0[:rows] = np.frombuffer(rec_y0, dtype=float).reshape(rows, m * (n + 1))
             if done:
-                tr.x_hat[:done] = np.array(rec_xh, dtype=float).reshape(done, N, m * n)
-                tr.u[:done] = np.array(rec_u, dtype=float).reshape(done, N, m)
-                tr.d_hat[:done] = np.array(rec_dh, dtype=float).reshape(done, N, m)
-                tr.d[:done] = np.array(rec_d, dtype=float).reshape(done, N, m)
+                tr.x_hat[:done] = np.frombuffer(rec_xh, dtype=float).reshape(done, N, m * n)
+                tr.u[:done] = np.frombuffer(rec_u, dtype=float).reshape(done, N, m)
+                tr.d_hat[:done] = np.frombuffer(rec_dh, dtype=float).reshape(done, N, m)
+                tr.d[:done] = np.frombuffer(rec_d, dtype=float).reshape(done, N, m)
         tr.steps_done = done
         wall = time.perf_counter() - wall0
         y, y0 = tr.outputs()
