@@ -240,6 +240,15 @@ class AgentNode:
         else:
             self.leader_channel.submit(now, payload)
 
+    def receive(self, kind: str, sender: int, payload: bytes, now: float) -> None:
+        """One inbox item ``(kind, sender, payload)``: "state", "meas" or "ref"."""
+        if kind == "state":
+            self.receive_state(sender, payload, now)
+        elif kind == "meas":
+            self.receive_meas(payload, now)
+        else:
+            self.receive_ref(payload, now)
+
     def deliver(self, now: float) -> None:
         """Move what the fault channels release by ``now`` into the tables."""
         self.table.decoder.now = self.leader.decoder.now = now

@@ -258,12 +258,7 @@ def loop_worker(args: argparse.Namespace) -> int:
     def agent_step(k: int) -> None:
         t, items = events[k]
         for kind, sender, payload in items:
-            if kind == "state":
-                node.receive_state(sender, payload, t)
-            elif kind == "meas":
-                node.receive_meas(payload, t)
-            else:
-                node.receive_ref(payload, t)
+            node.receive(kind, sender, payload, t)
         node.deliver(t)
         node.sense(t, k)
         node.act(t, k)

@@ -1376,12 +1376,7 @@ class AgentProcess(_Part):
             return True  # done already: an earlier iteration took a meas of this step
         t = k * dt
         for kind, sender, payload in self.inbox.take():
-            if kind == "state":
-                node.receive_state(sender, payload, t)
-            elif kind == "meas":
-                node.receive_meas(payload, t)
-            else:
-                node.receive_ref(payload, t)
+            node.receive(kind, sender, payload, t)
         node.deliver(t)
         if node.meas_step < 0:
             c["steps_without_meas"] += 1  # nothing to sense yet: publish nothing
