@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 
+from .barrier_gain import sampled_gain_cap
 from .consensus import BarrierConsensusLaw, LinearConsensusLaw, taylor_copy
 from .disturbance_observer import DisturbanceObserver
 from .high_gain_observer import CascadedHighGainObserver, PlainHighGainObserver
@@ -91,7 +92,7 @@ class AgentController:
         law_cls = BarrierConsensusLaw if self.barrier else LinearConsensusLaw
         self.laws = [law_cls(params, self.neighbour_weights, b, dt, axis=a) for a in range(m)]
         k2, w2, p2, k02 = params.K[1], params.omega[1], params.p[1], params.K0[1]
-        k_max = 2.0 / (params.a * dt)  # as the law's gain (BarrierConsensusLaw)
+        k_max = sampled_gain_cap(params.a, dt)  # as the law's gain (BarrierConsensusLaw)
         self.dobs = [
             DisturbanceObserver(k2, w2, p2, k02, params.a, sd0[a], k_max) for a in range(m)
         ]

@@ -34,6 +34,12 @@ ADAPTIVE = 0
 BARRIER = 1
 
 
+def sampled_gain_cap(a: float, dt: float) -> float:
+    """2 / (a dt): the largest K the sampled loop x[k+1] = x[k] - dt K tanh(a x) follows
+    without overshooting zero every step (the ``k_max`` of the module docstring)."""
+    return 2.0 / (a * dt)
+
+
 class BarrierAdaptiveGain:
     """K(t, sigma) of (8): one instance per sliding variable (s_i of (22), s_d of (29))."""
 

@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from .barrier_gain import BarrierAdaptiveGain
+from .barrier_gain import BarrierAdaptiveGain, sampled_gain_cap
 from .params import ControllerParams
 from .signals import LeaderSlot, NeighbourSlot
 
@@ -640,7 +640,11 @@ class BarrierConsensusLaw(_ConsensusLaw):
         # 2 / (a dt): above it the sampled loop u_s[k+1] = u_s[k] - dt K tanh(a s)
         # overshoots zero every step (its linearisation has gain 1 - a dt K < -1).
         self.gain = BarrierAdaptiveGain(
-            params.K[0], params.omega[0], params.p[0], params.K0[0], k_max=2.0 / (params.a * dt)
+            params.K[0],
+            params.omega[0],
+            params.p[0],
+            params.K0[0],
+            k_max=sampled_gain_cap(params.a, dt),
         )
         self._beta = params.beta
         self._a = params.a
