@@ -76,6 +76,7 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from bus.frames import Geodetic, SwarmFrame, VehicleFrame, ned_to_enu  # noqa: E402
+from bus.reference_trajectory import ReferenceLimits, ReferenceTrajectory  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -117,6 +118,10 @@ ARDUPILOT_MODES: dict[str, int] = {
     "SMART_RTL": 21,
 }
 HOLD_MODE = {"px4": "AUTO.LOITER", "ardupilot": "LOITER"}
+# How send_consensus turns u into setpoints: "reference" integrates u into a consistent
+# trajectory (bus.reference_trajectory); "state" is the first design (the measured state
+# moved ahead with u), kept to show why it was replaced: it oscillates on real autopilots.
+MAPPINGS = ("reference", "state")
 OFFBOARD_MODE = {"px4": "OFFBOARD", "ardupilot": "GUIDED"}
 
 
@@ -167,10 +172,11 @@ class VehicleLinkError(RuntimeError):
 class CommandRejected(VehicleLinkError):
     """The autopilot answered a command with a result other than ACCEPTED."""
 
-    def __init__(self, label: str, command: int, result: int) -> None:
+    def __init__(self, label: str, command: int, result: int, reason: str = "") -> None:
         self.command = command
         self.result = result
-        super().__init__(f"{label} rejected: {result_name(result)}")
+        why = f" ({reason})" if reason else ""
+        super().__init__(f"{label} rejected: {result_name(result)}{why}")
 
 
 class CommandTimeout(VehicleLinkError):
@@ -393,9 +399,23 @@ class VehicleLink:
         baud: int = 57600,
         clock: Callable[[], float] = time.monotonic,
         name: str | None = None,
+        mapping: str = "reference",
+        feedback: float = 0.0,
+        lead_s: float = 0.0,
+        reference_limits: ReferenceLimits | None = None,
     ) -> None:
         if not (math.isfinite(rate_hz) and rate_hz >= 2.5):
             raise ValueError("rate_hz must be >= 2.5 (PX4 leaves OFFBOARD below 2 Hz)")
+        if mapping not in MAPPINGS:
+            raise ValueError(f"mapping must be one of {', '.join(MAPPINGS)}, got {mapping!r}")
+        if not (math.isfinite(feedback) and 0.0 <= feedback <= 1.0):
+            raise ValueError(f"feedback must be in [0, 1], got {feedback!r}")
+        if not (math.isfinite(lead_s) and 0.0 <= lead_s <= 0.5):
+            raise ValueError(f"lead_s must be in [0, 0.5] s, got {lead_s!r}")
+        self.mapping = mapping
+        self.feedback = float(feedback)
+        self.lead_s = float(lead_s)
+        self.reference = ReferenceTrajectory(reference_limits)
         self.conn_string = conn
         self.frame = frame
         self.rate_hz = float(rate_hz)
@@ -419,6 +439,9 @@ class VehicleLink:
         self._armed = False
         self._last_heartbeat = -math.inf
         self._relative_alt: float | None = None
+        self._gps_fix: int | None = None  # GPS_RAW_INT.fix_type, when the autopilot sends it
+        self._prearm_ok: bool | None = None  # SYS_STATUS pre-arm bit, when it is reported
+        self._prearm_text = ""  # the autopilot's last "PreArm: ..." STATUSTEXT
         self._home_amsl: float | None = None
 
         self._vframe: VehicleFrame | None = None
@@ -501,28 +524,92 @@ class VehicleLink:
             )
         return self._autopilot
 
-    def wait_ready(self, timeout: float = 15.0) -> VehicleState:
-        """Wait until the vehicle's origin is known and a fresh position arrived."""
-        self.wait_connected(timeout)
+    def readiness(self) -> list[tuple[str, bool | None]]:
+        """Each stage a vehicle passes before it can fly, in order, and whether it has.
 
-        # Without a configured origin the vehicle has GPS: also wait for its home altitude.
-        need_global = self._origin_source != "configured"
+        ``None``: the autopilot does not report that stage (no GPS_RAW_INT, no pre-arm bit
+        in SYS_STATUS); such a stage is shown but never waited for.
+        """
+        s = self.state()
+        with self._lock:
+            need_global = self._origin_source != "configured"
+            gps = None if self._gps_fix is None else self._gps_fix >= 3
+            position = (
+                self._vframe is not None
+                and s is not None
+                and s.age <= self.state_timeout_s
+                and (not need_global or self._home_amsl is not None)
+            )
+            armed = self._armed
+            airborne = armed and (self._relative_alt or 0.0) > 0.5
+            return [
+                ("heartbeat", self._autopilot is not None),
+                ("GPS 3-D fix", True if not need_global and gps is None else gps),
+                ("EKF position", position),
+                ("ready to arm", self._prearm_ok if not armed else True),
+                ("armed", armed),
+                ("airborne", airborne),
+            ]
 
-        def missing() -> str | None:
-            s = self.state()
-            if self._vframe is None:
-                return "EKF origin"
-            if s is None or s.age > self.state_timeout_s:
-                return "fresh LOCAL_POSITION_NED"
-            if need_global and self._home_amsl is None:
-                return "GLOBAL_POSITION_INT"
-            return None
+    def readiness_text(self) -> str:
+        """``heartbeat ok, GPS 3-D fix ok, EKF position waiting, ...`` (for progress lines)."""
+        parts = []
+        for stage, done in self.readiness():
+            parts.append(f"{stage} {'ok' if done else 'n/a' if done is None else 'waiting'}")
+        return ", ".join(parts)
 
-        self._wait(lambda: missing() is None, timeout)
-        what = missing()
+    def _missing_for_position(self) -> str | None:
+        s = self.state()
+        if self._autopilot is None:
+            return "HEARTBEAT"
+        if self._vframe is None:
+            return "EKF origin (GPS_GLOBAL_ORIGIN or GLOBAL_POSITION_INT)"
+        if s is None or s.age > self.state_timeout_s:
+            return "fresh LOCAL_POSITION_NED"
+        if self._origin_source != "configured" and self._home_amsl is None:
+            return "GLOBAL_POSITION_INT"
+        return None
+
+    def wait_ready(
+        self,
+        timeout: float = 120.0,
+        on_progress: Callable[[str, float], None] | None = None,
+    ) -> VehicleState:
+        """Wait until the vehicle's origin is known and a fresh position arrived.
+
+        A real autopilot after power-on needs a GPS fix and a converged EKF first
+        (ArduCopter SITL: ~42 s from launch); the default covers a cold start.
+        ``on_progress(stage, elapsed_s)`` is called as each stage of ``readiness()``
+        is reached. On time-out the error names what is missing and the stages.
+        """
+        t0 = time.monotonic()
+        seen: set[str] = set()
+
+        def check() -> bool:
+            if on_progress is not None:
+                for stage, done in self.readiness():
+                    if done and stage not in seen:
+                        seen.add(stage)
+                        on_progress(stage, time.monotonic() - t0)
+            return self._missing_for_position() is None
+
+        self._wait(check, timeout)
+        what = self._missing_for_position()
         if what is not None:
-            raise VehicleLinkError(f"vehicle not ready within {timeout:g} s: no {what}")
-        return self.state()
+            gps = "" if self._gps_fix is None else f" (GPS fix type {self._gps_fix})"
+            raise VehicleLinkError(
+                f"vehicle not ready within {timeout:g} s: no {what}{gps}; {self.readiness_text()}"
+            )
+        state = self.state()
+        assert state is not None
+        return state
+
+    def wait_armable(self, timeout: float) -> None:
+        """Wait for the autopilot's pre-arm checks to pass (if it reports them)."""
+        self._wait(lambda: self._prearm_ok is not False, timeout)
+        if self._prearm_ok is False:
+            why = f": {self._prearm_text}" if self._prearm_text else ""
+            raise VehicleLinkError(f"pre-arm checks not passed within {timeout:g} s{why}")
 
     def wait_until(
         self, predicate: Callable[[VehicleState], bool], timeout: float, what: str
@@ -591,11 +678,54 @@ class VehicleLink:
             self.counters["non_finite_refused"] += 1
             self.hold("non-finite consensus input refused")
             return False
+        t = self._clock() if now is None else now
         with self._lock:
             self._u = u.copy()
+            if self.mapping == "reference":
+                ref = self.reference
+                measured = self._measured_now(t)
+                if not ref.engaged:
+                    if measured is None:
+                        return False  # nothing to start from; the stream keeps holding
+                    ref.engage(measured[0], measured[1], t)
+                ref.advance(u, t, None if measured is None else measured[0])
+                for flag in ref.flags:
+                    self.counters[f"reference_{flag}"] += 1
             self._source = "consensus"
-            self._feed_stamp = self._clock() if now is None else now
+            self._feed_stamp = t
         return True
+
+    def law_state(self, now: float | None = None) -> VehicleState | None:
+        """The state the consensus law flies on (swarm frame), at ``now``.
+
+        With ``mapping="reference"``: the reference trajectory at ``now`` blended with the
+        vehicle's measured state, ``x_ref + feedback (x_vehicle - x_ref)``; before the
+        reference is engaged (first step, after a hold) the measured state, which is where
+        it will start. With ``mapping="state"``: the measured state. None if the vehicle's
+        state is unknown.
+        """
+        t = self._clock() if now is None else now
+        with self._lock:
+            measured = self._measured_now(t)
+            if measured is None:
+                return None
+            if self.mapping == "reference" and self.reference.engaged:
+                ref_p, ref_v, _ = self.reference.at(t)
+                f = self.feedback
+                pos = ref_p + f * (measured[0] - ref_p)
+                vel = ref_v + f * (measured[1] - ref_v)
+                return VehicleState(pos, vel, t, 0.0)
+        if self.mapping == "state":
+            return self.state()
+        return VehicleState(measured[0], measured[1], t, 0.0)
+
+    def _measured_now(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """The freshest measured (pos, vel), moved to ``t`` at constant velocity; None if stale."""
+        s = self.state()
+        if s is None or s.age > self.state_timeout_s:
+            return None
+        age = max(0.0, t - s.stamp)
+        return s.pos_enu + s.vel_enu * age, s.vel_enu
 
     def send_setpoint(
         self,
@@ -624,6 +754,7 @@ class VehicleLink:
             return False
         with self._lock:
             self._user_sp = sp
+            self.reference.disengage()
             self._source = "setpoint"
             self._feed_stamp = self._clock() if now is None else now
         return True
@@ -631,6 +762,7 @@ class VehicleLink:
     def hold(self, reason: str = "hold requested") -> None:
         """Stream a hold at the present position until the next send_* call."""
         with self._lock:
+            self.reference.disengage()  # consensus resumes from where the vehicle is then
             if self._source != "hold":
                 self._hold_pos = None  # latched at the next tick from the freshest state
                 self._source = "hold"
@@ -640,11 +772,32 @@ class VehicleLink:
     def stop_streaming(self) -> None:
         """Stop sending setpoints (the autopilot's offboard-loss failsafe will act)."""
         with self._lock:
+            self.reference.disengage()
             self._source = "idle"
 
-    def arm(self, timeout: float = 3.0) -> None:
-        """Arm the motors; raises CommandRejected / CommandTimeout saying why not."""
-        self._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), "ARM", timeout)
+    def arm(self, timeout: float = 3.0, retry_s: float = 0.0) -> None:
+        """Arm the motors; raises CommandRejected / CommandTimeout saying why not.
+
+        ``retry_s`` > 0: an autopilot that is not ready yet answers TEMPORARILY_REJECTED
+        (PX4: "heading estimate not stable") or FAILED (ArduPilot: a pre-arm check); the
+        command is then repeated every second for up to ``retry_s`` seconds.
+        """
+        deadline = time.monotonic() + retry_s
+        retryable = (mavlink.MAV_RESULT_TEMPORARILY_REJECTED, mavlink.MAV_RESULT_FAILED)
+        while True:
+            try:
+                self._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), "ARM", timeout)
+                break
+            except CommandRejected as exc:
+                if exc.result not in retryable or time.monotonic() + 1.0 > deadline:
+                    if self._prearm_text:
+                        raise CommandRejected(
+                            "ARM", exc.command, exc.result, self._prearm_text
+                        ) from exc
+                    raise
+                self.counters["arm_retries"] += 1
+                self._rlog(logging.INFO, "arm-retry", "ARM %s: retrying", result_name(exc.result))
+                time.sleep(1.0)
         with self._lock:
             self._armed = True  # confirmed by the next HEARTBEAT
 
@@ -825,7 +978,16 @@ class VehicleLink:
                 )
         elif kind == "STATUSTEXT":
             self.counters["statustext"] += 1
-            self._log.info("autopilot: %s", msg.text)
+            text = str(msg.text)
+            if text.lower().startswith(("prearm", "preflight fail", "arming denied")):
+                self._prearm_text = text
+            self._log.info("autopilot: %s", text)
+        elif kind == "GPS_RAW_INT":
+            self._gps_fix = int(msg.fix_type)
+        elif kind == "SYS_STATUS":
+            bit = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+            if msg.onboard_control_sensors_present & bit:
+                self._prearm_ok = bool(msg.onboard_control_sensors_health & bit)
 
     def _on_heartbeat(self, msg: mavlink.MAVLink_heartbeat_message) -> None:
         kinds = {
@@ -945,6 +1107,9 @@ class VehicleLink:
                 float(mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT),
                 1e6 / self._global_position_hz,
             )
+            # Readiness: the GPS fix and the pre-arm state, once a second.
+            for msg_id in (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, mavlink.MAVLINK_MSG_ID_SYS_STATUS):
+                self._background_command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), 1e6)
         if not have_origin and now_mono - self._last_origin_request > 1.0:
             self._last_origin_request = now_mono
             self._background_command(
@@ -977,6 +1142,7 @@ class VehicleLink:
             if source in ("consensus", "setpoint") and now - self._feed_stamp > self.feed_timeout_s:
                 self.counters["watchdog_holds"] += 1
                 self._hold_pos = None
+                self.reference.disengage()
                 self._source = source = "hold"
                 self._rlog(
                     logging.WARNING,
@@ -993,6 +1159,12 @@ class VehicleLink:
             if state is None or state.age > self.state_timeout_s:
                 self.counters["state_stale_holds"] += 1
                 self.hold("vehicle state stale: holding instead of flying consensus")
+                source = "hold"
+            elif self.mapping == "reference":
+                with self._lock:
+                    if self.reference.engaged:
+                        pos, vel, acc = self.reference.at(now + self.lead_s)
+                        return Setpoint(pos, vel, acc)
                 source = "hold"
             else:
                 return consensus_setpoint(state.pos_enu, state.vel_enu, u, state.age + 0.5 * period)

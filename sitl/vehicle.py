@@ -118,6 +118,9 @@ _DEFAULT_INTERVALS: dict[int, float | None] = {
     mavlink.MAVLINK_MSG_ID_ATTITUDE: 1.0 / 10.0,
     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
     mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: None,
+    # Readiness, as both autopilots report it: the fix type, and the pre-arm bit.
+    mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
 }
 _REQUESTABLE = set(_DEFAULT_INTERVALS) | {mavlink.MAVLINK_MSG_ID_HOME_POSITION}
 
@@ -860,6 +863,25 @@ class VehicleSim:
             roll = math.atan2(s[1], up)
             pitch = math.atan2(-s[0], up)
             self._mav.attitude_send(boot_ms, roll, pitch, 0.0, 0.0, 0.0, 0.0)
+        elif msg_id == mavlink.MAVLINK_MSG_ID_GPS_RAW_INT:
+            g = enu_to_geodetic(ned_to_enu(x[0:3]), self.origin)
+            self._mav.gps_raw_int_send(
+                int(t * 1e6),
+                mavlink.GPS_FIX_TYPE_3D_FIX if ready else mavlink.GPS_FIX_TYPE_NO_FIX,
+                int(round(g.lat_deg * 1e7)),
+                int(round(g.lon_deg * 1e7)),
+                int(round(g.alt_m * 1000.0)),
+                80,
+                120,
+                0,
+                0,
+                12 if ready else 0,
+            )
+        elif msg_id == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
+            prearm = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+            self._mav.sys_status_send(
+                prearm, prearm, prearm if ready else 0, 200, 12000, -1, -1, 0, 0, 0, 0, 0, 0
+            )
         elif msg_id == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             if self._landed:
                 landed = mavlink.MAV_LANDED_STATE_ON_GROUND

@@ -419,7 +419,8 @@ def test_ardupilot_guided_timeout_stops_the_vehicle(make) -> None:
 def test_rejected_command_says_what_failed(make, autopilot: str, result: str) -> None:
     sim, link = make(autopilot, ready_after_s=60.0)
     link.wait_connected(3.0)
-    with pytest.raises(CommandRejected, match=f"^ARM rejected: {result}$") as info:
+    # The autopilot's own reason (its PreArm / Arming denied text) is appended once heard.
+    with pytest.raises(CommandRejected, match=rf"^ARM rejected: {result}( \(.+\))?$") as info:
         link.arm()
     assert info.value.command == 400
     assert link.status().counters["command_rejections"] == 1

@@ -516,6 +516,10 @@ class Launcher:
         if msg is not None and msg.role == "agent":
             self.health[parsed[1]] = msg.counters
 
+    def startup_text(self) -> str:
+        """What the progress line shows while the parts come up ("" shows nothing)."""
+        return ""
+
     def progress_text(self) -> tuple[float, str]:
         sc, n, m = self.sc, self.sc.n, self.sc.m
         if not self.health:
@@ -627,6 +631,10 @@ class Launcher:
             elif progress is not None and up:
                 t, text = self.progress_text()
                 progress(min(t, sc.duration), sc.duration, text)
+            elif progress is not None:
+                text = self.startup_text()
+                if text:
+                    progress(0.0, sc.duration, text)
             time.sleep(_POLL_S)
         if progress is not None:
             t, text = self.progress_text()

@@ -84,12 +84,14 @@ from .processes import (
 if TYPE_CHECKING:  # pymavlink is imported where a vehicle is flown: every `swarm agent`
     # process defines the vehicle flags (add_agent_args), few fly one.
     from bus.mavlink_adapter import LinkLimits, VehicleLink
+    from bus.reference_trajectory import ReferenceLimits
 
 log = logging.getLogger("swarm.vehicles")
 
 AUTOPILOTS = ("px4", "ardupilot")
 EXIT_VEHICLE = 5  # the vehicle could not be connected, armed, taken off or landed
 RECORD_NAME = "vehicle-{id}.npz"
+STAGE_NAME = "vehicle-{id}.stage"  # the agent's last readiness stage, for swarm run's display
 VEHICLE_KEYS = {
     "reference",
     "autopilot",
@@ -107,8 +109,13 @@ VEHICLE_KEYS = {
     "max_speed_up",
     "max_speed_down",
     "max_accel",
+    "max_accel_z",
     "fence_min",
     "fence_max",
+    "mapping",
+    "feedback",
+    "lead",
+    "leash",
 }
 AGENT_VEHICLE_KEYS = {"autopilot", "home", "seed", "wind", "gust_std", "conn", "origin_enu"}
 FORMATION_KEYS = {"max_rms", "max_ratio_direct"}
@@ -158,11 +165,15 @@ class VehiclePlan:
     connect_timeout_s: float
     land_timeout_s: float
     limits: LinkLimits
+    reference_limits: ReferenceLimits
     vehicles: dict[int, VehicleSpec]
     offsets: dict[int, tuple[float, float, float]]
     max_rms: float | None = None
     max_ratio_direct: float | None = None
     raw_limits: dict[str, Any] = field(default_factory=dict)
+    mapping: str = "reference"
+    feedback: float = 0.0
+    lead_s: float = 0.0
 
     def frame(self) -> SwarmFrame:
         return SwarmFrame(*self.reference)
@@ -243,12 +254,34 @@ def vehicle_plan(sc: Scenario) -> VehiclePlan:
     if "fence_min" in vt:
         limits_kw["fence_min_enu"] = _triple("vehicles.fence_min", vt["fence_min"])
         limits_kw["fence_max_enu"] = _triple("vehicles.fence_max", vt["fence_max"])
-    from bus.mavlink_adapter import LinkLimits
+    from bus.mavlink_adapter import MAPPINGS, LinkLimits
+    from bus.reference_trajectory import ReferenceLimits
 
     try:
         limits = LinkLimits(**limits_kw)
+        reference_limits = ReferenceLimits(
+            max_accel_xy=limits.max_accel,
+            max_accel_z=_where_num(
+                "vehicles.max_accel_z", vt.get("max_accel_z", 1.0), positive=True
+            ),
+            max_speed_xy=limits.max_speed_xy,
+            max_speed_up=limits.max_speed_up,
+            max_speed_down=limits.max_speed_down,
+            leash_m=_where_num("vehicles.leash", vt.get("leash", 2.0), positive=True),
+            fence_min_enu=limits.fence_min_enu,
+            fence_max_enu=limits.fence_max_enu,
+        )
     except ValueError as exc:
         raise ScenarioError(f"vehicles: {exc}") from exc
+    mapping = vt.get("mapping", "reference")
+    if mapping not in MAPPINGS:
+        raise ScenarioError(f"vehicles.mapping must be one of {MAPPINGS}, got {mapping!r}")
+    feedback = _where_num("vehicles.feedback", vt.get("feedback", 0.0), minimum=0.0)
+    if feedback > 1.0:
+        raise ScenarioError(f"vehicles.feedback must be in [0, 1], got {feedback!r}")
+    lead_s = _where_num("vehicles.lead", vt.get("lead", 0.0), minimum=0.0)
+    if lead_s > 0.5:
+        raise ScenarioError(f"vehicles.lead must be in [0, 0.5] s, got {lead_s!r}")
 
     specs: dict[int, VehicleSpec] = {}
     offsets: dict[int, tuple[float, float, float]] = {}
@@ -298,12 +331,13 @@ def vehicle_plan(sc: Scenario) -> VehiclePlan:
         land=_bool("vehicles.land", vt.get("land", True)),
         physics_hz=_where_num("vehicles.physics_hz", vt.get("physics_hz", 200.0), positive=True),
         connect_timeout_s=_where_num(
-            "vehicles.connect_timeout", vt.get("connect_timeout", 30.0), positive=True
+            "vehicles.connect_timeout", vt.get("connect_timeout", 120.0), positive=True
         ),
         land_timeout_s=_where_num(
             "vehicles.land_timeout", vt.get("land_timeout", 60.0), positive=True
         ),
         limits=limits,
+        reference_limits=reference_limits,
         vehicles=specs,
         offsets=offsets,
         max_rms=None if max_rms is None else _where_num("formation.max_rms", max_rms, True),
@@ -311,6 +345,9 @@ def vehicle_plan(sc: Scenario) -> VehiclePlan:
         if ratio is None
         else _where_num("formation.max_ratio_direct", ratio, positive=True),
         raw_limits=limits_kw,
+        mapping=mapping,
+        feedback=feedback,
+        lead_s=lead_s,
     )
 
 
@@ -454,7 +491,22 @@ class VehicleAgentProcess(AgentProcess):
 
     def _fail(self, reason: str, code: int = EXIT_VEHICLE) -> int:
         self.exit_reason = reason
+        self._stage(f"failed: {reason}")
         return code
+
+    def _stage(self, stage: str, detail: str | None = None) -> None:
+        """A readiness stage reached: logged, and written where ``swarm run`` shows it."""
+        self._event("vehicle", stage=stage, **({"detail": detail} if detail else {}))
+        if self.opts.out is None:
+            return
+        from .common import out_dir
+
+        path = out_dir(self.opts.out) / "logs" / STAGE_NAME.format(id=self.id)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(stage + "\n")
+        except OSError:
+            pass  # progress display only
 
     def _prepare(self) -> int:
         """Connect, wait for the origin, arm and take off if asked, then OFFBOARD/GUIDED hold."""
@@ -469,14 +521,23 @@ class VehicleAgentProcess(AgentProcess):
                 limits=plan.limits,
                 origin_enu=self.spec.origin_enu,
                 name=f"agent{self.id}",
+                mapping=plan.mapping,
+                feedback=plan.feedback,
+                lead_s=plan.lead_s,
+                reference_limits=plan.reference_limits,
             )
         except VehicleLinkError as exc:
             return self._fail(str(exc))
         link = self.link
         timeout = plan.connect_timeout_s
+        deadline = time.monotonic() + timeout
         try:
             self.autopilot = link.wait_connected(timeout)
-            ground = link.wait_ready(timeout)
+            self._stage("heartbeat", self.autopilot)
+            ground = link.wait_ready(
+                max(1.0, deadline - time.monotonic()),
+                on_progress=lambda stage, _s: self._stage(stage),
+            )
             status = link.status()
             flying = status.armed and (status.relative_alt_m or 0.0) > 0.5
             self._event("connected", autopilot=self.autopilot, conn=flight.conn, flying=flying)
@@ -491,7 +552,14 @@ class VehicleAgentProcess(AgentProcess):
                     )
                 height = flight.takeoff_m if flight.takeoff_m is not None else plan.takeoff_m
                 z0 = float(ground.pos_enu[2])
-                link.arm()
+                # Arm only once the autopilot says it is ready; a temporary refusal (an
+                # estimate still settling) is retried until the connect time-out.
+                link.wait_armable(max(1.0, deadline - time.monotonic()))
+                self._stage("ready to arm")
+                if self.autopilot == "ardupilot":
+                    link.set_mode("GUIDED")
+                link.arm(retry_s=max(0.0, deadline - time.monotonic()))
+                self._stage("armed")
                 link.takeoff(height)
                 self._event("take-off", height=height)
                 link.wait_until(
@@ -504,6 +572,7 @@ class VehicleAgentProcess(AgentProcess):
                 )
                 if self.stop.is_set():
                     return self._fail("stopped during take-off", EXIT_STOPPED)
+                self._stage("airborne")
             link.start_offboard()
             self._event("offboard", mode=link.status().mode)
         except VehicleLinkError as exc:
@@ -638,8 +707,13 @@ class VehicleAgentProcess(AgentProcess):
             link.hold("vehicle state stale")
             self._set_mode(k, t, STALE_HOLD, "vehicle state stale")
             return
-        # The vehicle's sample time in swarm time: the law knows how old its own state is.
-        node.set_measurement(s.axis_major(), t - s.age, k)
+        # What the law flies on: the reference trajectory the vehicle follows, blended with
+        # the vehicle's state by vehicles.feedback (bus.reference_trajectory); with
+        # mapping = "state" the vehicle's own, with its sample time in swarm time.
+        law = link.law_state()
+        if law is None:
+            law = s
+        node.set_measurement(law.axis_major(), t - law.age, k)
         self.pub_state.put(node.sense(t, k))
         mission_ok = mslot.valid and t - mslot.stamp <= node.policy.leader_timeout
         if not self._warm(t):
@@ -688,7 +762,8 @@ class VehicleAgentProcess(AgentProcess):
         self._sample(k, t)
         self.step = k
         ref = [0.0] * 9
-        self.reference.derivatives(t, ref)
+        # The same lead as the consensus stream: the vehicle's measured response lag.
+        self.reference.derivatives(t + self.plan.lead_s, ref)
         off = self.offset
         pos = [ref[3 * a] + off[a] for a in range(3)]
         vel = [ref[3 * a + 1] for a in range(3)]
@@ -1123,6 +1198,22 @@ class VehicleLauncher(_launcher_base()):  # type: ignore[misc]
             self.conns = [str(self.plan.vehicles[i].conn) for i in sc.agent_ids]
         self.sims: list[VehicleProc] = []
         self.tolerated: dict[tuple[str, int, int], str] = {}
+        # A vehicle agent is up once its vehicle is in the air: a cold EKF start, arming and
+        # the climb all come before its liveliness.
+        climb_s = 3.0 * (args.takeoff if args.takeoff is not None else self.plan.takeoff_m)
+        args.startup_timeout = max(
+            args.startup_timeout, self.plan.connect_timeout_s + climb_s + 30.0
+        )
+
+    def startup_text(self) -> str:
+        stages = []
+        for i in self.sc.agent_ids:
+            try:
+                stage = (self.logs / STAGE_NAME.format(id=i)).read_text().strip()
+            except OSError:
+                stage = "connecting"
+            stages.append(f"{i}: {stage}")
+        return "vehicles " + " | ".join(stages)
 
     def build_parts(self) -> None:
         super().build_parts()
