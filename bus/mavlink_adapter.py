@@ -695,6 +695,14 @@ class VehicleLink:
             self._feed_stamp = t
         return True
 
+    def applied_acceleration(self) -> np.ndarray:
+        """The acceleration the vehicle is being flown with (ENU): the last consensus u
+        after the reference's limits; with ``mapping="state"`` the u as sent."""
+        with self._lock:
+            if self.mapping == "reference" and self.reference.engaged:
+                return self.reference.a.copy()
+            return self._u.copy()
+
     def law_state(self, now: float | None = None) -> VehicleState | None:
         """The state the consensus law flies on (swarm frame), at ``now``.
 

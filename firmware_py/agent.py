@@ -371,6 +371,25 @@ class AgentController:
         self.steps += 1
         return self.u
 
+    def apply_limited(self, u_applied: Sequence[float]) -> None:
+        """The plant was given ``u_applied`` instead of ``act``'s output (an actuator limit).
+
+        The disturbance observer (27) integrated the law's u over the step; re-integrated
+        with what was applied, it does not read the limit as a disturbance and wind up
+        d_hat (and with it u) while the limit acts. ``nu`` of the next step reports the
+        applied input too. Allocation-free; a no-op where nothing was limited.
+        """
+        if self._faulted:
+            return
+        dt, g = self.dt, self._g
+        for a in range(self.m):
+            du = u_applied[a] - self.u[a]
+            if du == 0.0 or not _isfinite(du):
+                continue
+            if self.barrier:
+                self.dobs[a].phi += dt * g[a] * du
+            self.u[a] = u_applied[a]
+
     @property
     def holding(self) -> bool:
         return self._holding

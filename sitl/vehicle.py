@@ -91,8 +91,10 @@ from bus.mavlink_adapter import (
     mode_name,
 )
 from sitl.vehicle_dynamics import (
+    ARDUPILOT_GAINS,
     GRAVITY,
     ControllerGains,
+    GuidedTargetShaper,
     PositionController,
     VehicleParams,
     WindModel,
@@ -237,7 +239,13 @@ class VehicleSim:
         self._ground_d = float(home_ned[2])
         self._x = hover_state(home_ned)
         self._x[6:9] = 0.0
+        if gains is None and autopilot == "ardupilot":
+            gains = ARDUPILOT_GAINS
         self._ctrl = PositionController(gains)
+        # ArduPilot reshapes what it is sent (GuidedTargetShaper); PX4's offboard
+        # trajectory setpoint goes to its position controller as it is.
+        self._shaper = GuidedTargetShaper() if autopilot == "ardupilot" else None
+        self._shaping = False
         self._k = 0
         self._armed = False
         self._landed = True
@@ -390,6 +398,8 @@ class VehicleSim:
                     pos=np.array([self._land_xy[0], self._land_xy[1], x[2]]),
                     vel=np.array([0.0, 0.0, self.land_speed]),
                 )
+            if self._shaping and self._shaper is not None and self._mode == "GUIDED":
+                self._ctrl.set_target(*self._shaper.update(self.dt))
             a_cmd = self._ctrl.update(x[0:3], x[3:6], self.dt)
             x = rk4_step(f, t, x, a_cmd, self.dt, self.params)
         touching = x[2] >= self._ground_d
@@ -425,6 +435,7 @@ class VehicleSim:
                 self._set_mode("AUTO.LOITER", hold_at=point)
             else:
                 self._guided_target = (point, None, None)
+                self._shaping = False
                 self._ctrl.set_target(pos=point, vel=np.zeros(3))
             self._text(mavlink.MAV_SEVERITY_INFO, "Takeoff complete")
 
@@ -445,6 +456,7 @@ class VehicleSim:
             pos = self._guided_target[0]
             if pos is None:
                 pos = self._stopping_point()
+            self._shaping = False
             self._ctrl.set_target(pos=pos, vel=np.zeros(3))
 
     # ------------------------------------------------------------------ modes
@@ -452,6 +464,7 @@ class VehicleSim:
         x = self._x
         self._mode = name
         self._ctrl.reset()
+        self._shaping = False
         if name in ("AUTO.LOITER", "POSCTL", "MANUAL", "LOITER", "BRAKE", "STABILIZE"):
             self._hold_point = self._stopping_point() if hold_at is None else hold_at
             self._ctrl.set_target(pos=self._hold_point, vel=np.zeros(3))
@@ -758,7 +771,14 @@ class VehicleSim:
             self._guided_target = (pos, vel, acc)
             self._guided_update = t
             self._guided_timed_out = False
-            self._ctrl.set_target(pos, vel, acc)
+            if self._shaper is not None:
+                if not self._shaping:
+                    # A new target stream starts from where the vehicle is (init_NE_controller).
+                    self._shaper.reset(self._x[0:3], self._x[3:6])
+                    self._shaping = True
+                self._shaper.set_input(pos, vel, acc)
+            else:
+                self._ctrl.set_target(pos, vel, acc)
             self.counters["setpoints_applied"] += 1
         else:
             self.counters["setpoints_ignored"] += 1

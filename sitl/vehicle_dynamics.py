@@ -157,6 +157,12 @@ class ControllerGains:
     max_integral: float = 3.0
 
 
+# ArduCopter's AC_PosControl defaults (PSC_NE_POS_P 1, PSC_NE_VEL_P 2, PSC_NE_VEL_I 1);
+# with GuidedTargetShaper they reproduce the real SITL's recorded responses
+# (tests/test_guided_trace.py).
+ARDUPILOT_GAINS = ControllerGains(kp_xy=1.0, kv_xy=2.0, ki_xy=1.0)
+
+
 class PositionController:
     """Cascaded position/velocity controller: setters, ``update``, getters; no I/O."""
 
@@ -233,3 +239,119 @@ class PositionController:
 
     def acceleration_command(self) -> np.ndarray:
         return self._acc_cmd.copy()
+
+
+def sqrt_controller(error: float, p: float, second_order_limit: float, dt: float) -> float:
+    """ArduPilot's square-root controller: linear near zero, constant-deceleration beyond.
+
+    The correction (a rate) that closes ``error`` with gain ``p`` while never asking for
+    more than ``second_order_limit`` of its derivative, and never overshooting in ``dt``.
+    """
+    if second_order_limit <= 0.0:
+        correction = error * p
+    else:
+        linear = second_order_limit / (p * p)
+        if error > linear:
+            correction = math.sqrt(2.0 * second_order_limit * (error - 0.5 * linear))
+        elif error < -linear:
+            correction = -math.sqrt(2.0 * second_order_limit * (-error - 0.5 * linear))
+        else:
+            correction = error * p
+    if dt > 0.0:
+        bound = abs(error) / dt
+        correction = min(max(correction, -bound), bound)
+    return correction
+
+
+def sqrt_controller_accel(
+    error: float, rate_cmd: float, rate_state: float, p: float, second_order_limit: float
+) -> float:
+    """The rate of change of ``sqrt_controller``'s output along the motion (chain rule).
+
+    Added to the velocity correction it brakes an approach before it overshoots
+    (ArduPilot's ``sqrt_controller_accel``); zero when moving away from the target.
+    """
+    if rate_cmd * rate_state <= 0.0:
+        return 0.0
+    if second_order_limit <= 0.0 or abs(error) <= second_order_limit / (p * p):
+        return -p * rate_state
+    return -(second_order_limit / abs(rate_cmd)) * rate_state
+
+
+@dataclass(frozen=True)
+class ShapingLimits:
+    """ArduCopter GUIDED's kinematic limits (its defaults): WPNAV_ACCEL, WPNAV_ACCEL_Z,
+    PSC_JERK_NE, PSC_JERK_U (m/s^2, m/s^3)."""
+
+    accel_xy: float = 2.5
+    accel_z: float = 1.0
+    jerk_xy: float = 5.0
+    jerk_z: float = 5.0
+
+
+class GuidedTargetShaper:
+    """ArduCopter GUIDED's target shaping (AC_PosControl ``input_pos_vel_accel``), per axis.
+
+    ArduPilot does not track the target it is sent: it keeps its own desired position,
+    velocity and acceleration and moves them towards the sent ones with jerk- and
+    acceleration-limited shaping (``shape_pos_vel_accel``: a square-root controller on
+    the position error with gain k_v = jerk / accel, a P on the velocity error, the sent
+    acceleration as feed-forward, the result jerk-limited). Between messages it
+    integrates the sent velocity and acceleration forward. A consistent target within
+    the limits passes through unchanged; an inconsistent or too fast one is reshaped,
+    with lag. Setters, ``update(dt)``, getters; no I/O.
+    """
+
+    def __init__(self, limits: ShapingLimits | None = None) -> None:
+        self.limits = limits or ShapingLimits()
+        lim = self.limits
+        self._accel = np.array([lim.accel_xy, lim.accel_xy, lim.accel_z])
+        self._jerk = np.array([lim.jerk_xy, lim.jerk_xy, lim.jerk_z])
+        self._kv = self._jerk / self._accel
+        self._in_pos: np.ndarray | None = None
+        self._in_vel: np.ndarray | None = None
+        self._in_acc: np.ndarray | None = None
+        self.pos = np.zeros(3)
+        self.vel = np.zeros(3)
+        self.acc = np.zeros(3)
+
+    def reset(self, pos: np.ndarray, vel: np.ndarray) -> None:
+        """Desired state at the vehicle's (ArduPilot's init_NE/U_controller)."""
+        self.pos = np.array(pos, dtype=float)
+        self.vel = np.array(vel, dtype=float)
+        self.acc = np.zeros(3)
+
+    def set_input(
+        self, pos: np.ndarray | None, vel: np.ndarray | None, acc: np.ndarray | None
+    ) -> None:
+        """A new target; ``None`` parts are absent (type_mask), taken as zero rates."""
+        self._in_pos = None if pos is None else np.array(pos, dtype=float)
+        self._in_vel = np.zeros(3) if vel is None else np.array(vel, dtype=float)
+        self._in_acc = np.zeros(3) if acc is None else np.array(acc, dtype=float)
+
+    def update(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Advance by ``dt``; returns the desired (pos, vel, acc) the controller tracks."""
+        vel_in, acc_in = self._in_vel, self._in_acc
+        if vel_in is None or acc_in is None:
+            return self.pos, self.vel, self.acc
+        if self._in_pos is not None:
+            self._in_pos += vel_in * dt + 0.5 * acc_in * dt * dt
+        vel_in += acc_in * dt
+        self.pos += self.vel * dt + 0.5 * self.acc * dt * dt
+        self.vel += self.acc * dt
+        for k in range(3):
+            accel, jerk, kv = self._accel[k], self._jerk[k], self._kv[k]
+            if self._in_pos is not None:
+                error = self._in_pos[k] - self.pos[k]
+                correction = sqrt_controller(error, kv, accel, dt)
+                closing = self.vel[k] - vel_in[k]
+                correction += sqrt_controller_accel(error, correction, closing, kv, accel) / kv
+                target = (vel_in[k] + correction - self.vel[k]) * kv
+            else:
+                target = sqrt_controller(vel_in[k] - self.vel[k], kv, jerk, dt)
+            # The feed-forward is added on top of the bounded correction; the total is then
+            # held to what the vehicle may do (ArduPilot bounds it again at the lean limit).
+            target = min(max(min(max(target, -accel), accel) + acc_in[k], -accel), accel)
+            step = min(max(target - self.acc[k], -jerk * dt), jerk * dt)
+            self.acc[k] += step
+        return self.pos, self.vel, self.acc

@@ -318,3 +318,44 @@ def test_steady_state_step_does_not_allocate():
     print(f"tracemalloc: net {end - start} B, peak {peak - start} B")
     assert end - start <= 64
     assert peak - start <= 2048
+
+
+def _saturated_double_integrator_run(apply_limited: bool, limit: float = 0.5) -> list[float]:
+    """A double integrator far from its leader, its actuator limited to |u| <= limit."""
+    c = AgentController(1, double_integrator(1), params(2), {}, 1.0, DT, s_d0=0.0)
+    leader = LeaderSlot(2)
+    x = [5.0, 0.0]
+    d_hats = []
+    for k in range(3000):
+        t = k * DT
+        leader.y[0], leader.y[1], leader.y[2] = 0.0, 0.0, 0.0
+        leader.stamp, leader.valid = t, True
+        c.meas[0], c.meas[1] = x
+        c.sense(t)
+        u = c.act(t, [], leader)[0]
+        applied = min(max(u, -limit), limit)
+        if apply_limited:
+            c.apply_limited([applied])
+            assert c.u[0] == applied
+        x = [x[0] + DT * x[1] + 0.5 * DT * DT * applied, x[1] + DT * applied]
+        d_hats.append(c.d_hat[0])
+    return d_hats
+
+
+def test_an_applied_limit_is_not_read_as_a_disturbance():
+    # No disturbance acts: the observer must say so while the actuator limit holds u back.
+    # Told what was applied it does (anti-windup); fed the law's own u it winds up and
+    # reports the limit as a disturbance of the size of what was cut off.
+    with_limit = _saturated_double_integrator_run(apply_limited=True)
+    without = _saturated_double_integrator_run(apply_limited=False)
+    assert max(abs(d) for d in with_limit[500:]) < 0.05
+    assert max(abs(d) for d in without[500:]) > 1.0
+
+
+def test_apply_limited_is_a_no_op_when_nothing_was_limited():
+    c = paper_controller()
+    inputs = Inputs()
+    step(c, inputs, [1.0, 0.2, 0.0], 0.0)
+    phi, u = c.dobs[0].phi, list(c.u)
+    c.apply_limited(list(u))
+    assert c.dobs[0].phi == phi and c.u == u

@@ -447,6 +447,7 @@ class VehicleAgentProcess(AgentProcess):
                 "mission_hold_steps": 0,
                 "stale_hold_steps": 0,
                 "direct_steps": 0,
+                "limited_steps": 0,
             }
         )
 
@@ -738,6 +739,13 @@ class VehicleAgentProcess(AgentProcess):
                 self._set_mode(k, t, LAW_HOLD, "consensus inputs stale")
             elif link.send_consensus(u):
                 c["consensus_steps"] += 1
+                # The reference flies u within the autopilot's limits: the law's observer
+                # integrates what was flown, so a limit is not read as a disturbance.
+                applied = link.applied_acceleration()
+                if not np.array_equal(applied, u):
+                    c["limited_steps"] += 1
+                    node.controller.apply_limited(applied)
+                    u = node.controller.u
                 self._set_mode(k, t, FLYING)
             else:
                 c["consensus_refused"] += 1  # the link holds and counts why
