@@ -1180,11 +1180,26 @@ class VehicleLink:
             return user_sp
         with self._lock:
             if self._hold_pos is None and state is not None:
-                self._hold_pos = state.pos_enu.copy()
+                self._hold_pos = self._stopping_point(state)
             hold_pos = self._hold_pos
         if hold_pos is None:
             return None  # no position at all: nothing sound to send; autopilot failsafe acts
         return Setpoint(hold_pos, np.zeros(3), np.zeros(3))
+
+    def _stopping_point(self, state: VehicleState) -> np.ndarray:
+        """Where the vehicle comes to rest braking at the reference's acceleration limits.
+
+        Holding at the present position instead asks a fast vehicle to come back to where
+        it was, through its own overshoot (the autopilots' own hold modes brake to a
+        stopping point too).
+        """
+        lim = self.reference.limits
+        v = state.vel_enu
+        p = state.pos_enu.copy()
+        h = math.hypot(v[0], v[1])
+        p[0:2] += v[0:2] * (h / (2.0 * lim.max_accel_xy))
+        p[2] += v[2] * (abs(v[2]) / (2.0 * lim.max_accel_z))
+        return p
 
     def _send_setpoint_message(self, sp: Setpoint) -> None:
         with self._lock:

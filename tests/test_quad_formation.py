@@ -21,6 +21,7 @@ from tools.vehicle import add_parser as add_vehicle_parser
 from tools.vehicle import sim_argv
 from tools.vehicles import (
     DIRECT,
+    FAULT_HOLD,
     FLYING,
     FlightRecord,
     direct_window,
@@ -224,3 +225,45 @@ def test_quad_formation_acceptance(tmp_path) -> None:
     for rms, direct in zip(m["rms_tracking"], m["rms_direct"], strict=True):
         assert rms <= 0.3 and rms <= 2.0 * direct
     assert m["formation_ok"] is True
+
+
+def test_the_first_mapping_diverges_on_ardupilot_and_is_flagged_and_held(tmp_path) -> None:
+    """The old setpoint mapping (the measured state moved ahead with u) on ArduPilot.
+
+    It diverged on the real ArduCopter SITL (RMS 19-54 m, |u| to 8,300). Our ArduPilot-like
+    SITLs, with GUIDED's target shaping learnt from a real trace (test_guided_trace.py),
+    show it too; the formation health check stops the flight and holds the vehicles.
+    """
+    out = tmp_path / "out"
+    overrides = [
+        'vehicles.mapping="state"',
+        'vehicles.autopilot="ardupilot"',
+        "sim.duration=16.0",
+        "sim.rms_window=[8.0, 16.0]",
+        "vehicles.direct_baseline=false",
+    ]
+    done = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "run", "quad_formation", "--mode", "realtime"]
+        + [a for o in overrides for a in ("--set", o)]
+        + ["--out", str(out), "--quiet", "--no-record"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["diverged"] is True and m["formation_ok"] is False
+    assert m["formation_faults"] and max(m["rms_tracking"]) > 1.0, m["rms_tracking"]
+    sc = load("quad_formation", overrides)
+    for i, why in m["formation_faults"].items():
+        assert "formation error" in why or "limits" in why
+        rec = np.load(out / f"vehicle-{i}.npz")
+        held = rec["mode"][: sc.steps] == FAULT_HOLD
+        first = int(np.flatnonzero(held)[0])
+        assert np.all(held[first:])  # held to the end of the window, not flown on
+        # Braked to a stop near where it was held (no further than it takes to stop from
+        # the speeds reached), not flown on towards the fence.
+        moved = np.linalg.norm(rec["pos"][first : sc.steps] - rec["pos"][first], axis=1)
+        assert moved.max() < 10.0
+    assert all(v["landed"] for v in m["vehicles"])

@@ -39,7 +39,11 @@ Per agent ``vehicle = {...}``: ``autopilot``, ``home`` ([lat, lon, alt]), ``seed
 (configured EKF origin in the swarm frame, no GPS). Per agent ``offset`` = [E, N, U] m.
 
 ``[formation]``: ``max_rms`` (m) and ``max_ratio_direct``: acceptance limits reported as
-``formation_ok`` in metrics.json.
+``formation_ok`` in metrics.json. ``abort_error`` (m, default 10), ``abort_after`` (s, 1)
+and ``abort_limited`` (s, 5): an agent whose vehicle is farther than ``abort_error`` from
+its slot for ``abort_after`` s, or whose law asks for more than the reference's limits at
+every step for ``abort_limited`` s, stops flying the formation and holds; metrics.json
+names it in ``formation_faults`` and says ``diverged: true``.
 """
 
 from __future__ import annotations
@@ -118,10 +122,10 @@ VEHICLE_KEYS = {
     "leash",
 }
 AGENT_VEHICLE_KEYS = {"autopilot", "home", "seed", "wind", "gust_std", "conn", "origin_enu"}
-FORMATION_KEYS = {"max_rms", "max_ratio_direct"}
+FORMATION_KEYS = {"max_rms", "max_ratio_direct", "abort_error", "abort_after", "abort_limited"}
 
 # What a vehicle did at a step (the ``mode`` column of vehicle-<i>.npz).
-FLYING, LAW_HOLD, MISSION_HOLD, STALE_HOLD, DIRECT = 0, 1, 2, 3, 4
+FLYING, LAW_HOLD, MISSION_HOLD, STALE_HOLD, DIRECT, FAULT_HOLD = 0, 1, 2, 3, 4, 5
 NO_DATA = -1
 WARMUP_MAX_S = 1.0  # longest wait for every neighbour's first state before flying anyway
 MODE_NAMES = {
@@ -130,6 +134,7 @@ MODE_NAMES = {
     MISSION_HOLD: "mission hold",
     STALE_HOLD: "vehicle state stale",
     DIRECT: "direct baseline",
+    FAULT_HOLD: "formation fault hold",
     NO_DATA: "no data",
 }
 
@@ -174,6 +179,9 @@ class VehiclePlan:
     mapping: str = "reference"
     feedback: float = 0.0
     lead_s: float = 0.0
+    abort_error_m: float = 10.0
+    abort_after_s: float = 1.0
+    abort_limited_s: float = 5.0
 
     def frame(self) -> SwarmFrame:
         return SwarmFrame(*self.reference)
@@ -320,6 +328,11 @@ def vehicle_plan(sc: Scenario) -> VehiclePlan:
     _unknown("formation", ft, FORMATION_KEYS)
     max_rms = ft.get("max_rms")
     ratio = ft.get("max_ratio_direct")
+    abort_error = _where_num("formation.abort_error", ft.get("abort_error", 10.0), positive=True)
+    abort_after = _where_num("formation.abort_after", ft.get("abort_after", 1.0), minimum=0.0)
+    abort_limited = _where_num(
+        "formation.abort_limited", ft.get("abort_limited", 5.0), positive=True
+    )
     return VehiclePlan(
         reference=reference,
         takeoff_m=_where_num("vehicles.takeoff", vt.get("takeoff", 5.0), positive=True),
@@ -348,6 +361,9 @@ def vehicle_plan(sc: Scenario) -> VehiclePlan:
         mapping=mapping,
         feedback=feedback,
         lead_s=lead_s,
+        abort_error_m=abort_error,
+        abort_after_s=abort_after,
+        abort_limited_s=abort_limited,
     )
 
 
@@ -438,6 +454,11 @@ class VehicleAgentProcess(AgentProcess):
         self.landed: bool | None = None
         self._mode = NO_DATA
         self._warmed = False
+        self.fault: str | None = None  # why the formation was abandoned, if it was
+        self.max_error = 0.0
+        self._ref9 = [0.0] * 9
+        self._error_high_since: float | None = None
+        self._limited_since: float | None = None
         self.counters.update(
             {
                 "warmup_steps": 0,
@@ -448,6 +469,8 @@ class VehicleAgentProcess(AgentProcess):
                 "stale_hold_steps": 0,
                 "direct_steps": 0,
                 "limited_steps": 0,
+                "fault_hold_steps": 0,
+                "formation_faults": 0,
             }
         )
 
@@ -708,6 +731,16 @@ class VehicleAgentProcess(AgentProcess):
             link.hold("vehicle state stale")
             self._set_mode(k, t, STALE_HOLD, "vehicle state stale")
             return
+        if self.fault is not None or self._formation_fault(t, s):
+            # The formation was abandoned: the vehicle holds where it is for the rest of
+            # the window instead of being flown into its limits.
+            c["fault_hold_steps"] += 1
+            link.hold(f"formation fault: {self.fault}")
+            u = node.controller.hold(t)
+            self._set_mode(k, t, FAULT_HOLD, self.fault or "")
+            self.record.u[k] = u
+            self.pub_cmd.put(encode_cmd(self.id, self.cmd_seq.next(), t, k, list(u)))
+            return
         # What the law flies on: the reference trajectory the vehicle follows, blended with
         # the vehicle's state by vehicles.feedback (bus.reference_trajectory); with
         # mapping = "state" the vehicle's own, with its sample time in swarm time.
@@ -746,12 +779,51 @@ class VehicleAgentProcess(AgentProcess):
                     c["limited_steps"] += 1
                     node.controller.apply_limited(applied)
                     u = node.controller.u
+                    if self._limited_since is None:
+                        self._limited_since = t
+                else:
+                    self._limited_since = None
                 self._set_mode(k, t, FLYING)
             else:
                 c["consensus_refused"] += 1  # the link holds and counts why
                 self._set_mode(k, t, LAW_HOLD, "consensus output refused")
         self.record.u[k] = u
         self.pub_cmd.put(encode_cmd(self.id, self.cmd_seq.next(), t, k, list(u)))
+
+    def _formation_fault(self, t: float, s: Any) -> bool:
+        """Whether the formation has gone wrong enough to stop flying it (sets ``fault``).
+
+        Out of bounds: the vehicle more than ``formation.abort_error`` from its slot
+        (leader + offset) for ``formation.abort_after`` s. On the limits: the law's output
+        cut by the reference's limits at every step for ``formation.abort_limited`` s (a
+        law that asks for more than the vehicle can do for that long is not converging).
+        """
+        plan = self.plan
+        ref = self._ref9
+        self.reference.derivatives(t - s.age, ref)
+        err = math.sqrt(
+            sum((float(s.pos_enu[a]) - ref[3 * a] - self.offset[a]) ** 2 for a in range(3))
+        )
+        self.max_error = max(self.max_error, err)
+        if err > plan.abort_error_m:
+            if self._error_high_since is None:
+                self._error_high_since = t
+            if t - self._error_high_since >= plan.abort_after_s:
+                self.fault = (
+                    f"formation error {err:.1f} m > {plan.abort_error_m:g} m for "
+                    f"{plan.abort_after_s:g} s at t = {t:.1f} s"
+                )
+        else:
+            self._error_high_since = None
+        if self._limited_since is not None and t - self._limited_since >= plan.abort_limited_s:
+            self.fault = (
+                f"consensus output on the vehicle's limits for {plan.abort_limited_s:g} s "
+                f"at t = {t:.1f} s"
+            )
+        if self.fault is not None:
+            self.counters["formation_faults"] += 1
+            log.error("agent %d: formation fault: %s; holding", self.id, self.fault)
+        return self.fault is not None
 
     def _warm(self, t: float) -> bool:
         """Every neighbour and (if b_i > 0) the leader heard at least once, or 1 s has passed."""
@@ -809,6 +881,7 @@ class VehicleAgentProcess(AgentProcess):
             steps=self.steps,
             direct_steps=self.direct_steps,
             offset=self.offset,
+            formation_fault=self.fault,
         )
 
     def report(self) -> dict[str, Any]:
@@ -817,6 +890,7 @@ class VehicleAgentProcess(AgentProcess):
             "conn": self.flight.conn,
             "autopilot": self.autopilot,
             "landed": self.landed,
+            "formation_fault": self.fault,
             "events": self.events,
             "link": dict(self.link.counters) if self.link is not None else {},
         }
@@ -1105,7 +1179,12 @@ def vehicle_metrics(
     big = any(
         np.nanmax(np.abs(errors[i]), initial=0.0) > DIVERGENCE_BOUND for i in have if errors[i].size
     )
-    diverged = bool(big or any(v is None for v in tracking if v is not None))
+    faults = {
+        str(i): records[i]["meta"].get("formation_fault")
+        for i in have
+        if records[i]["meta"].get("formation_fault")
+    }
+    diverged = bool(big or faults)
     direct = per_agent(rms_direct)
     out: dict[str, Any] = {
         "scenario": sc.name,
@@ -1123,9 +1202,10 @@ def vehicle_metrics(
         "window_samples": per_agent(window_samples),
         "missing_records": [i for i in ids if i not in have],
         "vehicle_modes": modes,
+        "formation_faults": faults,
         "units": "m (3-D formation error from the vehicles' reported positions)",
     }
-    out["formation_ok"] = formation_ok(plan, tracking, direct)
+    out["formation_ok"] = False if faults else formation_ok(plan, tracking, direct)
     out.update(extra)
     return out
 
@@ -1335,6 +1415,8 @@ class VehicleLauncher(_launcher_base()):  # type: ignore[misc]
                     f"{fmt(metrics['rms_direct'][k]):>10}  {fmt(metrics['max_abs_u'][k]):>9}  "
                     f"{extra['vehicles'][k]['landed']}"
                 )
+            for i, why in metrics["formation_faults"].items():
+                print(f"agent {i}: FORMATION FAULT, vehicle held: {why}")
             if metrics["formation_ok"] is not None:
                 print(f"formation_ok: {metrics['formation_ok']}")
             print(f"wrote {self.out}/metrics.json, vehicle-<i>.npz, processes.json, logs/")
