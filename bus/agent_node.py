@@ -51,7 +51,7 @@ from firmware_py.consensus import taylor_in_place
 from firmware_py.signals import NeighbourSlot
 
 from .codec import Decoder, encode_cmd, encode_state
-from .faults import FaultPlan, LinkChannel
+from .faults import PLANT_ID, FaultPlan, LinkChannel
 from .messages import LEADER_ID, SeqCounter
 from .neighbours import LeaderTable, NeighbourTable
 
@@ -185,6 +185,8 @@ class AgentNode:
         plan = faults if faults is not None else FaultPlan()
         self.channels: dict[int, LinkChannel] = {j: plan.link(j, self.id) for j in neighbours}
         self.leader_channel = plan.link(LEADER_ID, self.id)
+        # The plant's measurement of this agent: a fault channel only if a plant table asks.
+        self.meas_channel = plan.plant_link(PLANT_ID, self.id)
         self.policy = staleness or StalenessPolicy()
         self.offset = [float(v) for v in offset] if offset is not None else [0.0] * c.m
         if len(self.offset) != c.m:
@@ -261,9 +263,22 @@ class AgentNode:
         if not ch.passthrough:
             for payload in ch.pop_due(now):
                 self.leader.offer(payload, now)
+        ch = self.meas_channel
+        if not ch.passthrough:
+            for payload in ch.pop_due(now):
+                self._take_meas(payload, now)
 
     def receive_meas(self, payload: bytes, now: float) -> bool:
-        """The plant's measurement of this agent -> controller.meas (formation offset removed)."""
+        """The plant's measurement of this agent -> controller.meas (formation offset removed).
+
+        True if it was taken (or, with faults on the plant link, handed to its channel)."""
+        ch = self.meas_channel
+        if not ch.passthrough:
+            ch.submit(now, payload)
+            return True
+        return self._take_meas(payload, now)
+
+    def _take_meas(self, payload: bytes, now: float) -> bool:
         self.meas_decoder.now = now
         fields = self.meas_decoder.parse_meas(payload, self.id)
         if fields is None:

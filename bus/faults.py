@@ -57,6 +57,17 @@ A scenario's ``[[faults]]`` tables (TOML -> list of dicts), each with:
     A partition is ``loss = 1.0`` with a ``window``, e.g.
     ``agents = [3], loss = 1.0, window = [5, 15]`` cuts agent 3 off (both
     directions, and from the leader) for 5 <= t < 15.
+``plant`` (``"meas"``, ``"cmd"`` or ``"both"``)
+    The table applies to the links between the plant and the agents instead of the
+    bus's: ``"meas"`` the plant's measurement of each agent (link ``plant -> i``),
+    ``"cmd"`` each agent's command to the plant (``i -> plant``), ``"both"`` both.
+    ``agents`` narrows it to those agents (``links`` is not used with ``plant``).
+    Without ``plant`` a table never touches these links, so ``links = "*"`` (and the
+    ``--latency/--jitter/--loss`` flags) keep meaning the bus. A lost measurement is
+    one the agent does not have when it senses (it predicts its state, then holds:
+    ``bus.agent_node``); a lost or late command leaves the plant on the last one
+    (then the vehicle failsafe, ``sitl.failsafe``). The flags ``--meas-latency``,
+    ``--meas-loss``, ``--cmd-latency`` and ``--cmd-loss`` build such tables.
 ``duplicate`` (0..1, default 0)
     With this probability a delivered message is delivered twice; the copy
     gets the same latency and its own, independently drawn jitter (so it may
@@ -120,6 +131,8 @@ __all__ = [
     "parse_duration",
     "parse_fraction",
     "cli_faults",
+    "cli_plant_faults",
+    "PLANT_ID",
 ]
 
 _INF = math.inf
@@ -143,8 +156,11 @@ _KNOWN_KEYS = frozenset(
         "loss_bad",
         "duplicate",
         "reorder",
+        "plant",
     }
 )
+PLANT_ID = -1  # the plant's end of a plant link: ``plant -> i`` (meas), ``i -> plant`` (cmd)
+PLANT_LINKS = ("meas", "cmd", "both")
 _DEFAULT_PARETO_SHAPE = 3.0
 
 
@@ -158,6 +174,14 @@ def _is_number(value: object) -> bool:
 
 def _is_node_id(value: object) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _is_link_end(value: object) -> bool:
+    return _is_node_id(value) or value == PLANT_ID
+
+
+def _end_name(node: int) -> str:
+    return "plant" if node == PLANT_ID else str(node)
 
 
 @dataclass(frozen=True)
@@ -179,6 +203,7 @@ class FaultSpec:
     loss_bad: float = 1.0
     duplicate: float = 0.0
     reorder: float = 0.0
+    plant: str | None = None  # None: the bus's links; else which plant links (PLANT_LINKS)
 
     @classmethod
     def from_table(cls, table: Mapping[str, Any], index: int = 0) -> FaultSpec:
@@ -216,6 +241,14 @@ class FaultSpec:
 
         links = cls._parse_links(table, where)
         agents = cls._parse_agents(table, where)
+        plant = table.get("plant")
+        if plant is not None:
+            if plant not in PLANT_LINKS:
+                raise ValueError(
+                    f"{where}.plant must be one of {', '.join(PLANT_LINKS)}, got {plant!r}"
+                )
+            if "links" in table:
+                raise ValueError(f"{where}.links is not used with plant (give agents instead)")
         if links is None and not agents and "links" not in table and "agents" in table:
             links = frozenset()  # `agents = []` alone matches nothing, not everything
         window = cls._parse_window(table, where)
@@ -258,6 +291,7 @@ class FaultSpec:
             loss_bad=loss_bad,
             duplicate=duplicate,
             reorder=reorder,
+            plant=plant,
         )
 
     @staticmethod
@@ -370,6 +404,15 @@ class FaultSpec:
 
     def matches(self, sender: int, receiver: int) -> bool:
         """True if this table applies to the directed link sender -> receiver."""
+        if sender == PLANT_ID or receiver == PLANT_ID:
+            if self.plant is None:
+                return False
+            meas = sender == PLANT_ID
+            if self.plant != "both" and self.plant != ("meas" if meas else "cmd"):
+                return False
+            return not self.agents or (receiver if meas else sender) in self.agents
+        if self.plant is not None:
+            return False
         if self.links is None and not self.agents:
             return True
         if self.links is not None and (sender, receiver) in self.links:
@@ -685,7 +728,7 @@ class FaultPlan:
         key = (sender, receiver)
         channel = self._channels.get(key)
         if channel is None:
-            if not (_is_node_id(sender) and _is_node_id(receiver)):
+            if not (_is_link_end(sender) and _is_link_end(receiver)):
                 raise ValueError(f"link ids must be ints >= 0, got {sender!r} -> {receiver!r}")
             specs = [spec for spec in self.specs if spec.matches(sender, receiver)]
             if specs:
@@ -695,10 +738,19 @@ class FaultPlan:
             self._channels[key] = channel
         return channel
 
+    def plant_link(self, sender: int, receiver: int) -> LinkChannel:
+        """A plant link (one end ``PLANT_ID``): its channel if a ``plant`` table matches it,
+        else a pass-through that is not listed in ``counters`` (runs without plant faults
+        report the links they always did)."""
+        if not any(spec.matches(sender, receiver) for spec in self.specs):
+            return LinkChannel(sender, receiver)
+        return self.link(sender, receiver)
+
     def counters(self) -> dict[str, dict[str, int | float]]:
-        """``{"<sender>-><receiver>": {...}}`` for every link used, JSON-serialisable."""
+        """``{"<sender>-><receiver>": {...}}`` for every link used, JSON-serialisable
+        (the plant's end is named ``plant``)."""
         return {
-            f"{s}->{r}": self._channels[(s, r)].counters.as_dict()
+            f"{_end_name(s)}->{_end_name(r)}": self._channels[(s, r)].counters.as_dict()
             for s, r in sorted(self._channels)
         }
 
@@ -779,3 +831,30 @@ def cli_faults(
         return []
     FaultSpec.from_table(table, 0)
     return [table]
+
+
+def cli_plant_faults(
+    meas_latency: str | float | None = None,
+    meas_loss: str | float | None = None,
+    cmd_latency: str | float | None = None,
+    cmd_loss: str | float | None = None,
+) -> list[dict[str, Any]]:
+    """The ``plant`` tables of ``--meas-latency/--meas-loss/--cmd-latency/--cmd-loss``.
+
+    A late measurement (``--meas-loss 4%``: 4 % of them miss the agent's step) and a late
+    or lost command are faults of the plant's links, as latency and loss are of the bus's.
+    """
+    tables = []
+    for plant, latency, loss, flag in (
+        ("meas", meas_latency, meas_loss, "--meas"),
+        ("cmd", cmd_latency, cmd_loss, "--cmd"),
+    ):
+        table: dict[str, Any] = {"plant": plant}
+        if latency is not None:
+            table["latency_ms"] = parse_duration(latency, f"{flag}-latency") * 1e3
+        if loss is not None:
+            table["loss"] = parse_fraction(loss, f"{flag}-loss")
+        if table.get("latency_ms") or table.get("loss"):
+            FaultSpec.from_table(table, len(tables))
+            tables.append(table)
+    return tables

@@ -16,7 +16,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from bus.agent_node import StalenessPolicy
+from bus.agent_node import AgentNode, StalenessPolicy
 from bus.faults import FaultPlan
 from firmware_py.agent import AgentController
 from firmware_py.model import Model, build_model
@@ -41,7 +41,8 @@ TOP_KEYS = {
     "formation",
 }
 SIM_KEYS = {"dt", "duration", "rms_window", "measurement"}
-BUS_KEYS = {"listen", "connect", "ns", "mode", "state_every"}
+# The scenario's [bus] table: defaults under the CLI flags of every process and of swarm run.
+BUS_KEYS = ("listen", "connect", "ns", "mode", "state_every")
 
 
 class ScenarioError(ValueError):
@@ -119,6 +120,21 @@ class Scenario:
             return ObserverParams.from_mapping(self.n, self.observer)
         except ParameterError as exc:
             raise ScenarioError(str(exc)) from exc
+
+    @property
+    def state_every(self) -> int:
+        """``bus.state_every``: agents publish their state every this many steps (default 1).
+
+        On the wire in every mode, and modelled by the in-process simulator, so ``swarm sim``
+        predicts what ``swarm run`` flies."""
+        return self.bus.get("state_every", 1)
+
+    def make_node(self, agent_id: int, faults: FaultPlan | None = None) -> AgentNode:
+        """Agent ``agent_id``'s bus-facing node: a fresh controller, the scenario's staleness
+        policy and formation offset, and ``faults`` (default: the scenario's own tables)."""
+        plan = faults if faults is not None else FaultPlan.from_config(self.faults, 0)
+        offset = self.agent_spec(agent_id).extra.get("offset")
+        return AgentNode(self.make_agent(agent_id), plan, StalenessPolicy(self.staleness), offset)
 
     def leader(self) -> LeaderReference:
         try:
@@ -336,9 +352,12 @@ def from_dict(raw: dict[str, Any], path: str = "<dict>") -> Scenario:
     bus_table = raw.get("bus", {})
     if not isinstance(bus_table, dict):
         raise ScenarioError("[bus] must be a table")
-    bad = sorted(set(bus_table) - BUS_KEYS)
+    bad = sorted(set(bus_table) - set(BUS_KEYS))
     if bad:
         raise ScenarioError(f"bus: unknown key(s) {bad}; known: {sorted(BUS_KEYS)}")
+    every = bus_table.get("state_every", 1)
+    if isinstance(every, bool) or not isinstance(every, int) or not 1 <= every <= 1000:
+        raise ScenarioError(f"bus.state_every must be an int in 1..1000, got {every!r}")
     try:
         StalenessPolicy(raw.get("staleness", {}))
         FaultPlan.from_config(raw.get("faults", []), 0)

@@ -15,18 +15,21 @@ leader tables), with an in-memory hand-over instead of Zenoh. One step k:
 
 from __future__ import annotations
 
+import math
 import time
 from array import array
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from bus.agent_node import AgentNode, StalenessPolicy
+from bus.agent_node import AgentNode
+from bus.agent_step import NOTHING, AgentStep
 from bus.codec import Decoder, encode_meas, encode_ref
-from bus.faults import FaultPlan
+from bus.faults import PLANT_ID, FaultPlan
 
+from .failsafe import scenario_failsafe
 from .metrics import DIVERGENCE_BOUND, compute_metrics
 from .plant import Plant
 from .scenario import Scenario
@@ -88,6 +91,32 @@ class Trace:
         )
 
 
+def trace_metrics(
+    sc: Scenario, trace: Trace, mode: str, diverged: bool, extra: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
+    """``sitl.metrics.compute_metrics`` of a trace (in-process or the plant process's),
+    formation offsets removed: the one "metrics from a trace"."""
+    y, y0 = trace.outputs()
+    if any(a.extra.get("offset") for a in sc.agents):
+        off = np.array([sc.agent_spec(i).extra.get("offset") or [0.0] * sc.m for i in trace.ids])
+        y = y - off[None, :, :]
+    return compute_metrics(
+        scenario=sc.name,
+        mode=mode,
+        ids=trace.ids,
+        t=trace.t,
+        y=y,
+        y0=y0,
+        u=trace.u,
+        edges=sc.edges,
+        b=sc.b,
+        window=sc.rms_window,
+        steps=trace.steps_done,
+        diverged=diverged,
+        extra=extra,
+    )
+
+
 @dataclass
 class SimResult:
     metrics: dict[str, Any]
@@ -96,18 +125,61 @@ class SimResult:
     wall_s: float = 0.0
 
 
+@dataclass(frozen=True)
+class Outage:
+    """Agent ``agent`` is dead for ``t_kill <= t < t_back`` (``t_back`` inf: never back).
+
+    What ``swarm run --mode realtime --restart on-failure`` does to a killed agent, in
+    simulated time: it stops (no state, no command; the plant holds its last command for
+    the vehicle failsafe's timeout, then brakes the vehicle: ``sitl.failsafe``), and at
+    ``t_back`` a fresh node from the scenario (nothing of the killed one survives) joins
+    as a restarted process does (``AgentController.reset``: the rejoin trajectory)."""
+
+    agent: int
+    t_kill: float
+    t_back: float = math.inf
+
+    @classmethod
+    def parse(cls, text: str) -> Outage:
+        """``"3:2.0:3.1"`` (agent 3 dead from 2.0 s until 3.1 s) or ``"3:2.0"`` (never back)."""
+        parts = text.split(":")
+        try:
+            if len(parts) not in (2, 3):
+                raise ValueError
+            agent, t_kill = int(parts[0]), float(parts[1])
+            t_back = float(parts[2]) if len(parts) == 3 else math.inf
+        except ValueError:
+            raise ValueError(f"--outage {text!r}: give AGENT:T_KILL[:T_BACK] (seconds)") from None
+        if not (math.isfinite(t_kill) and t_kill >= 0 and t_back > t_kill):
+            raise ValueError(f"--outage {text!r}: needs 0 <= T_KILL < T_BACK")
+        return cls(agent, t_kill, t_back)
+
+
 class InProcessSimulator:
-    def __init__(self, scenario: Scenario, faults: FaultPlan | None = None) -> None:
+    """Plant, leader and every agent in one process (see the module docstring).
+
+    ``faults`` act on the bus's links and, with ``plant`` tables, on the plant's: a
+    measurement the channel has not released is not there when the agent senses; a
+    command it has not released leaves the plant on the last one (then the vehicle
+    failsafe). ``outages`` kill agents and bring fresh ones back (``Outage``);
+    ``rejoin`` False restarts them without the rejoin trajectory.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        faults: FaultPlan | None = None,
+        outages: Sequence[Outage] = (),
+        rejoin: bool = True,
+    ) -> None:
         self.sc = sc = scenario
         self.faults = faults if faults is not None else FaultPlan.from_config(sc.faults, 0)
-        policy = StalenessPolicy(sc.staleness)
         self.ids = sc.agent_ids
-        self.nodes = {
-            i: AgentNode(
-                sc.make_agent(i), self.faults, policy, sc.agent_spec(i).extra.get("offset")
-            )
-            for i in self.ids
-        }
+        for outage in outages:
+            sc.agent_spec(outage.agent)  # a clear error for an unknown id
+        self.outages = list(outages)
+        self.rejoin = rejoin
+        self.nodes = {i: sc.make_node(i, self.faults) for i in self.ids}
         self.plant = Plant(
             [sc.models[i] for i in self.ids], [sc.agent_spec(i).x0 for i in self.ids]
         )
@@ -115,6 +187,48 @@ class InProcessSimulator:
         self.cmd_decoder = Decoder(sc.n, sc.m)
         self.neighbours = {i: list(sc.neighbours(i)) for i in self.ids}
         self.listeners = {i: [j for j in self.ids if i in self.neighbours[j]] for i in self.ids}
+        self.cmd_channels = [self.faults.plant_link(i, PLANT_ID) for i in self.ids]
+        self.failsafe = scenario_failsafe(sc)
+        self.now = 0.0
+        self.u_applied = [[0.0] * sc.m for _ in self.ids]
+        self.last_cmd_step = [-1] * len(self.ids)
+        self.steps: list[AgentStep | None] = []
+
+    def _agent_step(self, q: int) -> AgentStep:
+        """Agent ``q``'s step, its state handed to its listeners and its cmd to the plant."""
+        i, node = self.ids[q], self.nodes[self.ids[q]]
+        listeners = [(self.ids.index(j), j) for j in self.listeners[i]]
+        nodes = self.nodes
+
+        def publish_state(payload: bytes) -> None:
+            for qj, j in listeners:
+                if self.steps[qj] is not None:  # a killed agent hears nothing
+                    nodes[j].receive_state(i, payload, self.now)
+
+        channel = self.cmd_channels[q]
+
+        def publish_cmd(payload: bytes) -> None:
+            if channel.passthrough:
+                self._take_cmd(q, payload)
+            else:
+                channel.submit(self.now, payload)
+
+        return AgentStep(node, publish_state, publish_cmd, self.sc.dt, self.sc.state_every)
+
+    def _take_cmd(self, q: int, payload: bytes) -> None:
+        fields = self.cmd_decoder.parse_cmd(payload, self.ids[q])
+        # A rejected (e.g. non-finite) command never reaches the plant; the agent's step
+        # publishes zeros for a u that would not validate.
+        self.u_applied[q][:] = self._zero_u if fields is None else fields[3]
+        self.last_cmd_step[q] = fields[2] if fields is not None else self.last_cmd_step[q]
+
+    def _outage_events(self) -> dict[int, list[tuple[str, int]]]:
+        dt, events = self.sc.dt, {}
+        for o in self.outages:
+            events.setdefault(math.ceil(o.t_kill / dt - 1e-9), []).append(("kill", o.agent))
+            if math.isfinite(o.t_back):
+                events.setdefault(math.ceil(o.t_back / dt - 1e-9), []).append(("back", o.agent))
+        return events
 
     def run(self, progress: Callable[[int, int], None] | None = None) -> SimResult:
         sc, ids, nodes, plant = self.sc, self.ids, self.nodes, self.plant
@@ -133,17 +247,18 @@ class InProcessSimulator:
             m=m,
         )
         ref = [0.0] * (m * (n + 1))
-        u_applied = [[0.0] * m for _ in ids]
-        zero_u = [0.0] * m
-        node_list = [nodes[i] for i in ids]
-        controllers = [node.controller for node in node_list]
-        listeners = [[nodes[j] for j in self.listeners[i]] for i in ids]
-        hears_leader = [node.hears_leader for node in node_list]
+        u_applied = self.u_applied
+        self._zero_u = [0.0] * m
+        self.steps = agents = [self._agent_step(q) for q in range(N)]
+        cmd_channels = [None if ch.passthrough else ch for ch in self.cmd_channels]
+        faulty_cmds = any(ch is not None for ch in cmd_channels)
+        events = self._outage_events()
+        failsafe = self.failsafe if (faulty_cmds or events) else None
+        hidden = [math.nan] * (m * n)
         # Rows are appended to flat C arrays and viewed as numpy once at the end: numpy
         # item assignment per step costs more than the step itself, and lists of lists
         # would keep ~2 kB of float objects alive per step (more memory, slower long runs).
         rec_x, rec_xh, rec_y0, rec_u, rec_d, rec_dh = (array("d") for _ in range(6))
-        parse_cmd = self.cmd_decoder.parse_cmd
         diverged = False
         # isfinite(v) and |v| < bound, in C: bound.__gt__(nan) is False.
         below_bound = float(DIVERGENCE_BOUND).__gt__
@@ -151,32 +266,48 @@ class InProcessSimulator:
         wall0 = time.perf_counter()
         report_every = max(1, steps // 100)
         for k in range(steps):
-            t = k * dt
+            t = self.now = k * dt
+            for what, i in events.get(k, ()):
+                q = ids.index(i)
+                if what == "kill":
+                    agents[q] = None
+                else:  # a fresh node: nothing of the killed one survives
+                    nodes[i] = sc.make_node(i, self.faults)
+                    nodes[i].controller.reset(rejoin=self.rejoin)
+                    agents[q] = self._agent_step(q)
             self.leader.derivatives(t, ref)
             rec_y0.extend(ref)
             rec_x.extend(row_x)
             ref_payload = encode_ref(k + 1, t, k, ref)
-            for q, node in enumerate(node_list):
-                if hears_leader[q]:  # b_i = 0: the reference is not this agent's input
+            for q, agent in enumerate(agents):
+                if agent is None:
+                    continue
+                node = agent.node
+                if node.hears_leader:  # b_i = 0: the reference is not this agent's input
                     node.receive_ref(ref_payload, t)
                 node.receive_meas(encode_meas(ids[q], k + 1, t, k, plant.x[q]), t)
             # Phase 1: every agent publishes before any agent acts.
-            for q, node in enumerate(node_list):
-                payload = node.sense(t, k)
-                sender = ids[q]
-                for other in listeners[q]:
-                    other.receive_state(sender, payload, t)
-            for node in node_list:
-                node.deliver(t)
+            sensed = [NOTHING if agent is None else agent.sense(k, t) for agent in agents]
             # Phase 2.
-            for q, node in enumerate(node_list):
-                fields = parse_cmd(node.act(t, k), ids[q])
-                # A rejected (e.g. non-finite) command never reaches the plant.
-                u_applied[q][:] = zero_u if fields is None else fields[3]
-                c = controllers[q]
-                rec_xh.extend(c.state)
+            for q, agent in enumerate(agents):
+                if sensed[q] >= 0:
+                    agent.act(k, t)
+            if faulty_cmds:
+                for q, ch in enumerate(cmd_channels):
+                    if ch is not None:
+                        for payload in ch.pop_due(t):
+                            self._take_cmd(q, payload)
+            if failsafe is not None:
+                failsafe.apply(k, self.last_cmd_step, plant.x, u_applied)
+            for q, agent in enumerate(agents):
+                if agent is None:
+                    rec_xh.extend(hidden)
+                    rec_dh.extend(hidden[:m])
+                else:
+                    c = agent.node.controller
+                    rec_xh.extend(c.state)
+                    rec_dh.extend(c.d_hat)
                 rec_u.extend(u_applied[q])
-                rec_dh.extend(c.d_hat)
             try:
                 plant.step(t, u_applied, dt)
             except (OverflowError, ValueError, ZeroDivisionError):
@@ -207,23 +338,11 @@ class InProcessSimulator:
                 tr.d[:done] = np.frombuffer(rec_d, dtype=float).reshape(done, N, m)
         tr.steps_done = done
         wall = time.perf_counter() - wall0
-        y, y0 = tr.outputs()
-        if sc.agents and any(a.extra.get("offset") for a in sc.agents):
-            off = np.array([nodes[i].offset for i in ids])
-            y = y - off[None, :, :]
-        metrics = compute_metrics(
-            scenario=sc.name,
-            mode="inproc",
-            ids=ids,
-            t=tr.t,
-            y=y,
-            y0=y0,
-            u=tr.u,
-            edges=sc.edges,
-            b=sc.b,
-            window=sc.rms_window,
-            steps=tr.steps_done,
-            diverged=diverged,
+        metrics = trace_metrics(
+            sc,
+            tr,
+            "inproc",
+            diverged,
             extra={
                 "dt": dt,
                 "wall_s": wall,

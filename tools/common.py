@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from bus.faults import FaultPlan, cli_faults
+from bus.faults import FaultPlan, cli_faults, cli_plant_faults
 from sitl.scenario import Scenario, load
 
 
@@ -33,6 +33,13 @@ def add_fault_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--jitter-model", default="uniform", choices=("uniform", "normal", "pareto"))
     g.add_argument("--loss", help="loss probability, e.g. 10%% or 0.1")
     g.add_argument("--seed", type=int, default=0, help="seed of every random fault decision")
+    g = p.add_argument_group(
+        "plant link faults (the plant's measurements and the agents' commands)"
+    )
+    g.add_argument("--meas-latency", help="latency of the plant's measurement of each agent")
+    g.add_argument("--meas-loss", help="share of measurements that miss the agent's step, e.g. 4%%")
+    g.add_argument("--cmd-latency", help="latency of each agent's command to the plant")
+    g.add_argument("--cmd-loss", help="share of commands the plant never gets")
 
 
 def load_scenario(args: argparse.Namespace) -> Scenario:
@@ -46,6 +53,12 @@ def fault_plan(sc: Scenario, args: argparse.Namespace) -> FaultPlan:
         getattr(args, "jitter", None),
         getattr(args, "loss", None),
         jitter_model=getattr(args, "jitter_model", "uniform"),
+    )
+    tables += cli_plant_faults(
+        getattr(args, "meas_latency", None),
+        getattr(args, "meas_loss", None),
+        getattr(args, "cmd_latency", None),
+        getattr(args, "cmd_loss", None),
     )
     return FaultPlan.from_config(tables, getattr(args, "seed", 0))
 

@@ -69,20 +69,21 @@ from typing import Any
 import numpy as np
 
 from bus import keys
-from bus.agent_node import AgentNode, CheckedDecoder, StalenessPolicy
-from bus.codec import MAX_ABS, Decoder, encode_cmd, encode_health, encode_meas, encode_ref
+from bus.agent_node import CheckedDecoder
+from bus.agent_step import END, HELD, NOTHING, AgentStep
+from bus.codec import Decoder, encode_health, encode_meas, encode_ref
 from bus.faults import FaultPlan
 from bus.messages import SeqCounter
 from bus.transport import Bus, LivelinessWatcher, make_config
 from firmware_py.loop import FixedStepLoop
-from sitl.metrics import DIVERGENCE_BOUND, compute_metrics
+from sitl.failsafe import scenario_failsafe
+from sitl.metrics import DIVERGENCE_BOUND
 from sitl.plant import Plant
 from sitl.scenario import Scenario
-from sitl.simulator import Trace
+from sitl.simulator import Trace, trace_metrics
 
 from .fastpath import PolledInbox
 from .lockstep_inbox import LockstepInbox
-from .supervise import CmdFailsafe
 
 log = logging.getLogger("swarm.process")
 
@@ -666,13 +667,7 @@ class PlantProcess(_Part):
         self.diverged = False
         self.counters.update({"cmd_stale": 0, "cmd_duplicate": 0, "cmd_late_steps": 0})
         # Realtime: the vehicle's own hold when its agent's cmds stop (tools/supervise.py).
-        self.failsafe = CmdFailsafe(
-            [sc.models[i] for i in self.ids],
-            [list(sc.controller_params(i).alpha) for i in self.ids],
-            sc.n,
-            sc.m,
-            self.dt,
-        )
+        self.failsafe = scenario_failsafe(sc)
         self.wall_s = 0.0
         self.publishers: dict[int, Any] = {}
         self.cmd_slots: list[int] = []  # inbox slot of each agent's cmd key (ids order)
@@ -904,31 +899,6 @@ class PlantProcess(_Part):
         write_json(d / "metrics.json", metrics)
 
 
-def trace_metrics(
-    sc: Scenario, trace: Trace, mode: str, diverged: bool, extra: Mapping[str, Any] | None = None
-) -> dict[str, Any]:
-    """``sitl.metrics.compute_metrics`` of a plant trace, offsets removed as ``swarm sim`` does."""
-    y, y0 = trace.outputs()
-    if any(a.extra.get("offset") for a in sc.agents):
-        off = np.array([sc.agent_spec(i).extra.get("offset") or [0.0] * sc.m for i in trace.ids])
-        y = y - off[None, :, :]
-    return compute_metrics(
-        scenario=sc.name,
-        mode=mode,
-        ids=trace.ids,
-        t=trace.t,
-        y=y,
-        y0=y0,
-        u=trace.u,
-        edges=sc.edges,
-        b=sc.b,
-        window=sc.rms_window,
-        steps=trace.steps_done,
-        diverged=diverged,
-        extra=extra,
-    )
-
-
 # -- leader -------------------------------------------------------------------------------------
 
 
@@ -1084,12 +1054,23 @@ class AgentProcess(_Part):
         sc.agent_spec(agent_id)  # a clear error for an unknown id
         super().__init__(sc, opts, agent_id)
         self.faults = faults if faults is not None else FaultPlan.from_config(sc.faults, 0)
-        self.node = AgentNode(
-            sc.make_agent(agent_id),
-            self.faults,
-            StalenessPolicy(sc.staleness),
-            sc.agent_spec(agent_id).extra.get("offset"),
+        self.node = sc.make_node(agent_id, self.faults)
+        # The one agent step (bus.agent_step); its counters are this process's.
+        self.agent = AgentStep(
+            self.node,
+            self._put_state,
+            self._put_cmd,
+            sc.dt,
+            sc.state_every,
+            self.counters,
+            end=sc.steps,
         )
+        if opts.mode == "lockstep" and not self.node.meas_channel.passthrough:
+            # Every agent waits for its neighbours' states of each step: an agent without
+            # its measurement publishes none, and the swarm would wait for it.
+            raise ValueError(
+                "faults on the plant's measurement links need --mode realtime (or swarm sim)"
+            )
         self.neighbours = list(sc.neighbours(agent_id))
         self.hears_leader = self.node.hears_leader
         # Step peeks of raw payloads (lockstep arrivals); their counts are not reported.
@@ -1097,17 +1078,6 @@ class AgentProcess(_Part):
         # Lockstep: the seq of each sender's step that counted as arrived (0: the leader), so
         # a replay carrying the current step number does not count as the step's arrival.
         self.peek_seq: dict[int, int] = {}
-        self.cmd_check = Decoder(sc.n, sc.m)
-        self.fallback_seq = SeqCounter()
-        self.zero_u = [0.0] * sc.m
-        self.counters.update(
-            {
-                "cmd_invalid_zeroed": 0,
-                "steps_without_meas": 0,
-                "meas_late_steps": 0,
-                "meas_ahead_steps": 0,
-            }
-        )
         self.pub_state: Any = None
         self.pub_cmd: Any = None
         self.pub_health: Any = None
@@ -1138,28 +1108,16 @@ class AgentProcess(_Part):
         self.pub_cmd = bus.publisher(keys.plant_cmd(ns, i))
         self.pub_health = bus.publisher(keys.agent_health(ns, i))
 
-    def _checked_cmd(self, cmd: bytes, t: float, k: int) -> bytes:
-        # sitl.simulator applies zeros for a cmd that fails validation; publish those zeros,
-        # so the plant never has to tell our invalid cmd from injected garbage.
-        if self.cmd_check.parse_cmd(cmd, self.id) is not None:
-            return cmd
-        self.counters["cmd_invalid_zeroed"] += 1
-        return encode_cmd(self.id, self.fallback_seq.next(), t, k, self.zero_u)
+    def _put_state(self, payload: bytes) -> None:
+        self.pub_state.put(payload)
 
-    def _realtime_cmd(self, cmd: bytes, t: float, k: int) -> bytes:
-        # ``cmd`` encodes the controller's u with our own id, seq, t and k, so only u can
-        # fail the plant's checks: a finite 2-norm <= MAX_ABS bounds every element (and is
-        # inf/nan if any is). That costs ~0.3 us instead of re-parsing the cmd (~8 us of the
-        # 1 ms step); anything else takes the full check.
-        if math.hypot(*self.node.controller.u) <= MAX_ABS:
-            return cmd
-        return self._checked_cmd(cmd, t, k)
+    def _put_cmd(self, payload: bytes) -> None:
+        self.pub_cmd.put(payload)
 
     # -- lockstep --------------------------------------------------------------------------
 
     def run_lockstep(self, bus: Bus) -> int:
-        node, dt = self.node, self.dt
-        self.last_state = self.last_cmd = b""
+        agent, dt = self.agent, self.dt
         arrived = self.arrived = dict.fromkeys(self.neighbours, False)
         meas_slot = self.meas_slot
 
@@ -1186,15 +1144,15 @@ class AgentProcess(_Part):
             code = self._wait(meas_in, self._missing_meas, meas_where)
             if code != EXIT_OK or self.plant_left:
                 return code
-            self.last_state = node.sense(t, k)
+            if not agent.publishes_state(k):  # bus.state_every: no neighbour sends this step
+                for j in arrived:
+                    arrived[j] = True
+            agent.sense(k, t)  # the meas of step k is in: it senses at k (no plant faults)
             self.sensed = True
-            self.pub_state.put(self.last_state)
             code = self._wait(inputs_in, self._missing_inputs, self._first_missing)
             if code != EXIT_OK or self.plant_left:
                 return code
-            node.deliver(t)
-            self.last_cmd = self._checked_cmd(node.act(t, k), t, k)
-            self.pub_cmd.put(self.last_cmd)
+            agent.act(k, t)
             self.step = k
             self._maybe_health(k)
         self._linger()
@@ -1271,6 +1229,7 @@ class AgentProcess(_Part):
 
     def _handle_lockstep(self, items: Iterable[tuple[str, int, bytes]]) -> None:
         node, k, t, peek, c = self.node, self.k, self.t, self.peek, self.counters
+        agent = self.agent
         for kind, sender, payload in items:
             if kind == "state":
                 fields = peek.parse_state(payload, sender)
@@ -1304,13 +1263,15 @@ class AgentProcess(_Part):
                     self.meas_ok = node.receive_meas(payload, t)
                 elif s == k:
                     c["resent_ignored"] += 1
-                    if self.sensed:  # the plant re-sent the step: our state may be lost
-                        self.pub_state.put(self.last_state)
+                    if self.sensed and agent.state_step == k:
+                        # The plant re-sent the step: our state may be lost.
+                        self.pub_state.put(agent.last_state)
                         c["resends"] += 1
-                elif s == k - 1 and self.last_cmd:
+                elif s == k - 1 and agent.last_cmd:
                     c["resent_ignored"] += 1
-                    self.pub_state.put(self.last_state)
-                    self.pub_cmd.put(self.last_cmd)
+                    if agent.state_step == k - 1:
+                        self.pub_state.put(agent.last_state)
+                    self.pub_cmd.put(agent.last_cmd)
                     c["resends"] += 1
                 elif s < k:
                     node.receive_meas(payload, t)  # a replay: rejected as stale there
@@ -1369,40 +1330,16 @@ class AgentProcess(_Part):
 
     def realtime_step(self, k: int) -> bool:
         """One period of the real-time loop at loop step ``k``; False after the last step."""
-        node, dt, c = self.node, self.dt, self.counters
         if k >= self.steps:
             return False
         if k <= self.step:
             return True  # done already: an earlier iteration took a meas of this step
-        t = k * dt
-        for kind, sender, payload in self.inbox.take():
-            node.receive(kind, sender, payload, t)
-        node.deliver(t)
-        if node.meas_step < 0:
-            c["steps_without_meas"] += 1  # nothing to sense yet: publish nothing
+        done = self.agent.step(k, k * self.dt, self.inbox.take())
+        if done == NOTHING:
             return True
-        if not node.measurement_fresh(t):
-            # No state from old data; the cmd holds the last output, then zero.
-            self.pub_cmd.put(self._realtime_cmd(node.act_without_measurement(t, k), t, k))
-            self.step = k
-            self._maybe_health(k)
-            return k < self.steps - 1
-        if node.meas_step < k:
-            c["meas_late_steps"] += 1  # the plant's meas of step k was not in: older one
-        elif node.meas_step > k:
-            # Woken after the plant's next period: sensed at the loop's t, a meas of
-            # k + 1 would put the observer one period behind the plant (s_d off by
-            # x_n' dt, the size of omega: a jump of d_hat). Take the step of the
-            # meas instead, as a loop that had skipped the period would.
-            c["meas_ahead_steps"] += node.meas_step - k
-            k = node.meas_step
-            if k >= self.steps:
-                return False
-            t = k * dt
-        state = node.sense(t, k)
-        if k % self.opts.state_every == 0:
-            self.pub_state.put(state)
-        self.pub_cmd.put(self._realtime_cmd(node.act(t, k), t, k))
+        if done == END:
+            return False
+        k = k if done == HELD else done
         self.step = k
         self._maybe_health(k)
         return k < self.steps - 1
@@ -1494,6 +1431,10 @@ def cli_main(role: str, args: argparse.Namespace) -> int:
     sc = load_scenario(args)
     opts = options_from_args(sc, args)
     if role == "plant":
+        plan = fault_plan(sc, args)
+        if any(spec.plant in ("cmd", "both") for spec in plan.specs):
+            log.error("plant: faults on the command links are modelled by `swarm sim` only")
+            return 2
         return run_plant(sc, opts)
     if role == "leader":
         return run_leader(sc, opts)
