@@ -230,22 +230,21 @@ def oneway_send(args: argparse.Namespace) -> int:
 # -- loop jitter ------------------------------------------------------------------------------
 
 
+def _discard(_payload: bytes) -> None:
+    """A publisher that publishes nowhere (the replayed agent's state and cmd)."""
+
+
 def loop_worker(args: argparse.Namespace) -> int:
-    from bus.agent_node import AgentNode, StalenessPolicy
-    from bus.faults import FaultPlan
+    from bus.agent_step import AgentStep
     from firmware_py.realtime import restore_scheduling, try_realtime
     from sitl.scenario import load
 
     with open(args.recording, "rb") as f:
         rec = pickle.load(f)
     sc = load(rec["scenario"], rec["overrides"])
-    agent_id = rec["agent_id"]
-    node = AgentNode(
-        sc.make_agent(agent_id),
-        FaultPlan.from_config(sc.faults, 0),
-        StalenessPolicy(sc.staleness),
-        sc.agent_spec(agent_id).extra.get("offset"),
-    )
+    node = sc.make_node(rec["agent_id"])
+    # The agent step every host runs; what it publishes goes nowhere here.
+    agent = AgentStep(node, _discard, _discard, sc.dt, sc.state_every)
     events: list[tuple[float, list[tuple[str, int, bytes]]]] = rec["events"]
     expected_u: list[list[float]] = rec["u"]
     warmup = rec["warmup"]
@@ -257,11 +256,7 @@ def loop_worker(args: argparse.Namespace) -> int:
 
     def agent_step(k: int) -> None:
         t, items = events[k]
-        for kind, sender, payload in items:
-            node.receive(kind, sender, payload, t)
-        node.deliver(t)
-        node.sense(t, k)
-        node.act(t, k)
+        agent.step(k, t, items)
         if node.controller.u != expected_u[k]:
             mismatches[0] += 1
 

@@ -20,7 +20,6 @@ and a fresh agent cannot produce the state of a step it never sensed, so
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
