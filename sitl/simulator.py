@@ -271,6 +271,9 @@ class InProcessSimulator:
                 q = ids.index(i)
                 if what == "kill":
                     agents[q] = None
+                    node = nodes[i]  # what was on the wire to it is gone with it
+                    for ch in (*node.channels.values(), node.leader_channel, node.meas_channel):
+                        ch.pop_due(math.inf)
                 else:  # a fresh node: nothing of the killed one survives
                     nodes[i] = sc.make_node(i, self.faults)
                     nodes[i].controller.reset(rejoin=self.rejoin)

@@ -164,53 +164,25 @@ def test_injected_counters_per_link_match_the_configured_loss(runs) -> None:
 # -- late measurements in real time: the agent predicts its own state ---------------------------
 
 
-def _late_measurement_run(late_share: float, seed: int) -> tuple[float, float]:
-    """Paper case 1 to 12 s where a share of the plant's measurements miss the agent's step.
-
-    The in-process simulator's two-phase step, except that a late measurement is simply not
-    there when the agent senses (it predicts its state, as a realtime agent process does).
-    Returns (worst RMS tracking error, largest one-step change of any u) over 10 s < t <= 12 s.
+def _late_measurement_run(late_share: float, seed: int) -> tuple[float, float, int]:
+    """Paper case 1 to 12 s where a share of the plant's measurements miss the agent's step:
+    ``swarm sim --meas-loss`` (a late measurement is not there when the agent senses; it
+    predicts its state, as a realtime agent process does). Returns (worst RMS tracking error
+    over 10 s < t <= 12 s, largest one-step change of any u after 10 s, steps predicted).
     """
-    import random
+    import numpy as np
 
-    from bus.codec import encode_meas, encode_ref
-    from sitl.scenario import load
-    from sitl.simulator import InProcessSimulator
+    from tools.cli import build_parser
+    from tools.sim import simulate as swarm_sim
 
-    rng = random.Random(seed)
-    sim = InProcessSimulator(load(SCENARIO, ["sim.duration=12.0", "sim.rms_window=[10.0, 12.0]"]))
-    sc, ids, plant = sim.sc, sim.ids, sim.plant
-    nodes = [sim.nodes[i] for i in ids]
-    listeners = [[sim.nodes[j] for j in sim.listeners[i]] for i in ids]
-    ref = [0.0] * (sc.m * (sc.n + 1))
-    u = [[0.0] * sc.m for _ in ids]
-    squares, samples, max_du = [0.0] * len(ids), 0, 0.0
-    for k in range(sc.steps):
-        t = k * sc.dt
-        sim.leader.derivatives(t, ref)
-        for q, node in enumerate(nodes):
-            if node.hears_leader:
-                node.receive_ref(encode_ref(k + 1, t, k, ref), t)
-            if k == 0 or rng.random() >= late_share:
-                node.receive_meas(encode_meas(ids[q], k + 1, t, k, plant.x[q]), t)
-        for q, node in enumerate(nodes):
-            state = node.sense(t, k)
-            for other in listeners[q]:
-                other.receive_state(ids[q], state, t)
-        for node in nodes:
-            node.deliver(t)
-        for q, node in enumerate(nodes):
-            new = sim.cmd_decoder.parse_cmd(node.act(t, k), ids[q])[3]
-            if t > 10.0:
-                max_du = max(max_du, abs(new[0] - u[q][0]))
-            u[q][:] = new
-        plant.step(t, u, sc.dt)
-        if t + sc.dt > 10.0:
-            y0 = sim.leader.derivatives(t + sc.dt, ref)[0]
-            for q in range(len(ids)):
-                squares[q] += (plant.x[q][0] - y0) ** 2
-            samples += 1
-    return max(math.sqrt(s / samples) for s in squares), max_du
+    argv = ["sim", SCENARIO, "--set", "sim.duration=12.0", "--set", "sim.rms_window=[10.0, 12.0]"]
+    argv += ["--meas-loss", f"{late_share:%}", "--seed", str(seed)]
+    metrics, result = swarm_sim(build_parser().parse_args(argv), quiet=True)
+    trace = result.trace
+    after = trace.t[1 : trace.steps_done] > 10.0
+    du = np.abs(np.diff(trace.u[: trace.steps_done, :, 0], axis=0))[after]
+    predicted = sum(a["meas_predicted_steps"] for a in metrics["per_agent"].values())
+    return max(metrics["rms_tracking"]), float(du.max()), predicted
 
 
 @pytest.mark.parametrize("seed", [1, 4, 6])
@@ -219,6 +191,8 @@ def test_late_measurements_do_not_kick_the_output(seed: int) -> None:
     # state with nu (the previous step's u) moved the observer's s_d, its barrier gain hit the
     # cap, and u jumped by up to ~50-90 in one step, where the on-time loop changes it by at
     # most 1.4. Measured max |du|: 5.3, 47.9, 4.2 with the old prediction; 2.1, 2.3, 1.5 now.
-    worst, max_du = _late_measurement_run(0.04, seed)
+    worst, max_du, predicted = _late_measurement_run(0.04, seed)
+    # 4 agents x 12000 steps, 4 % late: ~1920 predicted (binomial sd ~43).
+    assert 1700 <= predicted <= 2150, predicted
     assert worst <= 2e-4
     assert max_du <= 5.0

@@ -1,9 +1,8 @@
-"""A reset agent's rejoin trajectory (firmware_py.agent) and the in-process restart emulation
-(sitl.restart): kill, vehicle failsafe, a fresh agent, reconvergence."""
+"""A reset agent's rejoin trajectory (firmware_py.agent) and a kill-and-restart in-process
+(``swarm sim --outage``): kill, vehicle failsafe, a fresh agent, reconvergence."""
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import tracemalloc
 
@@ -15,8 +14,7 @@ from firmware_py.params import ControllerParams
 from firmware_py.signals import LeaderSlot, NeighbourSlot
 from sitl.leader import LeaderReference
 from sitl.models import paper_agent
-from sitl.restart import Outage, run_with_restart
-from sitl.scenario import load
+from tests.helpers import sets
 
 DT = 1e-3
 
@@ -100,27 +98,43 @@ def test_rejoin_s_is_validated():
             controller(rejoin_s=bad)
 
 
-# -- the emulated restart (the classes the processes use, one process, no clocks) ---------------
+# -- a kill and restart in-process: `swarm sim --outage` (the classes the processes use) ----------
 
-SHORT = dataclasses.replace(
-    load("paper_case1"), dt=0.002, duration=8.0, rms_window=[7.0, 8.0]
-)  # what tests/test_restart.py runs for real
+# What tests/test_restart.py runs for real (dt = 2 ms, 8 s); every bus message half a step
+# late, so each neighbour's freshest state is the previous step's, as in real time.
+SHORT = ["sim.dt=0.002", "sim.duration=8.0", "sim.rms_window=[7.0, 8.0]"]
+
+
+def sim_with_outage(*flags: str):
+    from tools.cli import build_parser
+    from tools.sim import simulate
+
+    argv = ["sim", "paper_case1", *sets(SHORT), "--latency", "1ms", "--outage", "3:2.0:3.1"]
+    metrics, result = simulate(build_parser().parse_args([*argv, *flags]), quiet=True)
+    return metrics, result
 
 
 def test_a_restarted_agent_reconverges_and_without_the_rejoin_it_does_not():
-    outage = Outage(3, 2.0, 3.1)  # back after 1.1 s, as measured for real
-    q = SHORT.agent_ids.index(3)
-    rejoined = run_with_restart(SHORT, outage)
-    plain = run_with_restart(SHORT, outage, rejoin=False)
-    assert not rejoined.metrics["diverged"] and not plain.metrics["diverged"]
+    rejoined, rejoined_run = sim_with_outage()  # back after 1.1 s, as measured for real
+    plain, _ = sim_with_outage("--no-rejoin")
+    assert rejoined["outages"] == [{"agent": 3, "t_kill": 2.0, "t_back": 3.1}]
+    assert not rejoined["diverged"] and not plain["diverged"]
+    q = rejoined["agents"].index(3)
+    trace = rejoined_run.trace
+    y, y0 = trace.outputs()
+    err = np.abs(y[:, q, 0] - y0[:, 0])
     # The vehicle was braked to rest far from the trajectory (error of order 1) ...
-    k_back = round(outage.t_back / SHORT.dt)
-    assert rejoined.err[k_back, q] > 0.5
-    assert np.abs(rejoined.x[k_back, q, 1:]).max() < 1.0  # rates braked (leader's: up to 4, 8)
+    k_back = round(3.1 / 0.002)
+    assert err[k_back] > 0.5
+    assert np.abs(trace.x[k_back, q, 1:]).max() < 1.0  # rates braked (leader's: up to 4, 8)
+    assert rejoined["per_agent"]["3"]["lost_events"] == 0  # a fresh node: nothing lost yet
     # ... and is on it again: measured 1.4e-6 (the paper's law from that error: 0.31).
-    assert rejoined.metrics["rms_tracking"][q] <= 1e-3
-    assert plain.metrics["rms_tracking"][q] > 1e-2
-    assert rejoined.nodes[3].controller.rejoins == 1
+    assert rejoined["rms_tracking"][q] <= 1e-3
+    assert plain["rms_tracking"][q] > 1e-2
+    assert rejoined_run.nodes[3].controller.rejoins == 1
+    # Its neighbours dropped the edge while it was away.
+    for j in ("2", "4"):
+        assert rejoined["per_agent"][j]["lost_events"] >= 1
 
 
 def test_a_rejoining_step_allocates_nothing():

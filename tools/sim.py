@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
+import math
 
-from sitl.simulator import InProcessSimulator
+from sitl.simulator import InProcessSimulator, Outage
 
 from .common import (
     Progress,
@@ -29,6 +31,21 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     add_scenario_args(p)
     add_fault_args(p)
+    g = p.add_argument_group("agent faults")
+    g.add_argument(
+        "--outage",
+        action="append",
+        default=[],
+        type=Outage.parse,
+        metavar="AGENT:T_KILL[:T_BACK]",
+        help="kill an agent at T_KILL s and start a fresh one at T_BACK s (repeatable), as "
+        "swarm run --restart on-failure does; the plant's failsafe brakes its vehicle",
+    )
+    g.add_argument(
+        "--no-rejoin",
+        action="store_true",
+        help="a restarted agent starts the law at once (no rejoin trajectory)",
+    )
     p.add_argument("--out", default=None, help="folder for metrics.json and trace.npz")
     p.add_argument("--json", action="store_true", help="print metrics.json instead of the table")
     p.add_argument("--quiet", action="store_true", help="no progress display")
@@ -38,7 +55,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def simulate(args: argparse.Namespace, quiet: bool = False) -> tuple[dict, object]:
     sc = load_scenario(args)
     plan = fault_plan(sc, args)
-    sim = InProcessSimulator(sc, plan)
+    outages = getattr(args, "outage", [])
+    sim = InProcessSimulator(sc, plan, outages, rejoin=not getattr(args, "no_rejoin", False))
     progress = None if quiet else Progress(f"sim {sc.name}")
     result = sim.run(progress=progress)
     if progress is not None:
@@ -47,6 +65,11 @@ def simulate(args: argparse.Namespace, quiet: bool = False) -> tuple[dict, objec
     result.metrics.update(scenario_facts(sc))
     result.metrics["overrides"] = list(args.overrides)
     result.metrics["seed"] = getattr(args, "seed", 0)
+    if outages:
+        result.metrics["outages"] = [
+            {**dataclasses.asdict(o), "t_back": o.t_back if o.t_back < math.inf else None}
+            for o in outages
+        ]
     return result.metrics, result
 
 
