@@ -17,6 +17,7 @@ from bus.faults import FaultPlan
 from bus.frames import Geodetic, SwarmFrame
 from sitl.scenario import ScenarioError, from_dict, load
 from sitl.simulator import InProcessSimulator
+from tools.run import parse_vehicles
 from tools.vehicle import add_parser as add_vehicle_parser
 from tools.vehicle import sim_argv
 from tools.vehicles import (
@@ -25,7 +26,6 @@ from tools.vehicles import (
     FlightRecord,
     direct_window,
     formation_ok,
-    parse_vehicles,
     vehicle_metrics,
     vehicle_plan,
 )

@@ -11,8 +11,17 @@ from __future__ import annotations
 
 import argparse
 
-from .processes import add_process_args, cli_main
-from .vehicles import add_agent_args
+from .common import fault_plan, load_scenario
+from .processes import (
+    add_process_args,
+    log,
+    options_from_args,
+    run_agent,
+    run_leader,
+    run_plant,
+    setup_logging,
+)
+from .vehicles import add_agent_args, run_vehicle_agent
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -37,3 +46,21 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     return cli_main("agent", args)
+
+
+def cli_main(role: str, args: argparse.Namespace) -> int:
+    """What ``swarm plant|leader|agent`` run (tools/plant.py etc. are thin wrappers)."""
+    setup_logging(getattr(args, "verbose", False))
+    sc = load_scenario(args)
+    opts = options_from_args(sc, args)
+    if role == "plant":
+        plan = fault_plan(sc, args)
+        if any(spec.plant in ("cmd", "both") for spec in plan.specs):
+            log.error("plant: faults on the command links are modelled by `swarm sim` only")
+            return 2
+        return run_plant(sc, opts)
+    if role == "leader":
+        return run_leader(sc, opts)
+    if getattr(args, "mavlink", None):
+        return run_vehicle_agent(sc, args.id, opts, args)
+    return run_agent(sc, args.id, opts, fault_plan(sc, args))

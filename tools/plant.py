@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import argparse
 
-from .processes import add_process_args, cli_main
+from .agent import cli_main
+from .processes import add_process_args
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

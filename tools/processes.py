@@ -1403,7 +1403,7 @@ class AgentProcess(_Part):
 # -- entry points ------------------------------------------------------------------------------
 
 
-def _setup_logging(verbose: bool) -> None:
+def setup_logging(verbose: bool) -> None:
     logging.basicConfig(
         level=logging.INFO if verbose else logging.WARNING, format="%(name)s: %(message)s"
     )
@@ -1421,28 +1421,6 @@ def run_agent(
     sc: Scenario, agent_id: int, opts: ProcessOptions, faults: FaultPlan | None = None
 ) -> int:
     return AgentProcess(sc, agent_id, opts, faults).main()
-
-
-def cli_main(role: str, args: argparse.Namespace) -> int:
-    """What ``swarm plant|leader|agent`` run (tools/plant.py etc. are thin wrappers)."""
-    from .common import fault_plan, load_scenario
-
-    _setup_logging(getattr(args, "verbose", False))
-    sc = load_scenario(args)
-    opts = options_from_args(sc, args)
-    if role == "plant":
-        plan = fault_plan(sc, args)
-        if any(spec.plant in ("cmd", "both") for spec in plan.specs):
-            log.error("plant: faults on the command links are modelled by `swarm sim` only")
-            return 2
-        return run_plant(sc, opts)
-    if role == "leader":
-        return run_leader(sc, opts)
-    if getattr(args, "mavlink", None):
-        from .vehicles import run_vehicle_agent  # the agent flies its own vehicle
-
-        return run_vehicle_agent(sc, args.id, opts, args)
-    return run_agent(sc, args.id, opts, fault_plan(sc, args))
 
 
 def read_report(folder: Path, role: str, process_id: int) -> dict[str, Any] | None:
@@ -1466,7 +1444,6 @@ __all__: Sequence[str] = [
     "trace_metrics",
     "options_from_args",
     "add_process_args",
-    "cli_main",
     "read_report",
     "EXIT_OK",
     "EXIT_PEER_GONE",

@@ -33,6 +33,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -65,6 +66,15 @@ from .processes import (
     trace_metrics,
 )
 from .supervise import RESTART_POLICIES, RestartPolicy
+from .vehicles import (
+    VehicleProc,
+    _add_flight_args,
+    has_vehicles,
+    start_vehicles,
+    stop_vehicles,
+    vehicle_metrics,
+    vehicle_plan,
+)
 
 log = logging.getLogger("swarm.run")
 
@@ -147,8 +157,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--json", action="store_true", help="print metrics.json instead of the table")
     p.add_argument("--quiet", action="store_true", help="no progress display")
-    from .vehicles import add_run_args
-
     add_run_args(p)
     p.set_defaults(func=run)
 
@@ -816,11 +824,184 @@ def _signal_group(pid: int, sig: int) -> None:
         pass
 
 
+# -- swarm run with vehicles ------------------------------------------------------------------
+
+
+def add_run_args(p: argparse.ArgumentParser) -> None:
+    """The vehicle flags of ``swarm run``."""
+    g = p.add_argument_group("vehicles (scenarios with a [vehicles] table)")
+    g.add_argument(
+        "--vehicles",
+        default=None,
+        metavar="CONN,...",
+        help="fly these running vehicles (one MAVLink connection per agent, in [[agents]] "
+        "order) instead of starting the built-in vehicle SITLs",
+    )
+    _add_flight_args(g)
+
+
+def uses_vehicles(sc: Scenario, args: argparse.Namespace) -> bool:
+    return has_vehicles(sc) or bool(getattr(args, "vehicles", None))
+
+
+def parse_vehicles(text: str, ids: Sequence[int]) -> list[str]:
+    conns = [c.strip() for c in text.split(",") if c.strip()]
+    if len(conns) != len(ids):
+        raise ValueError(
+            f"--vehicles lists {len(conns)} connection(s) for {len(ids)} agents "
+            f"(one per agent, in [[agents]] order: {', '.join(map(str, ids))})"
+        )
+    return conns
+
+
+class VehicleLauncher(Launcher):
+    """``swarm run`` for vehicles: SITLs (or ``--vehicles``), recorder, leader, agents; no plant."""
+
+    def __init__(self, sc: Scenario, args: argparse.Namespace) -> None:
+        mode = args.mode or sc.bus.get("mode")
+        if mode not in (None, "realtime"):
+            raise ValueError(f"vehicles fly in realtime: --mode {mode} is not possible")
+        args.mode = "realtime"
+        super().__init__(sc, args)
+        self.plan = vehicle_plan(sc)
+        self.builtin = not getattr(args, "vehicles", None)
+        self.conns: list[str] = []
+        if not self.builtin:
+            self.conns = parse_vehicles(args.vehicles, sc.agent_ids)
+        elif any(self.plan.vehicles[i].conn for i in sc.agent_ids):
+            missing = [i for i in sc.agent_ids if not self.plan.vehicles[i].conn]
+            if missing:
+                raise ValueError(f"agents {missing} have no vehicle.conn (give all, or none)")
+            self.builtin = False
+            self.conns = [str(self.plan.vehicles[i].conn) for i in sc.agent_ids]
+        self.sims: list[VehicleProc] = []
+        self.tolerated: dict[tuple[str, int, int], str] = {}
+
+    def build_parts(self) -> None:
+        super().build_parts()
+        a = self.args
+        self.parts = [p for p in self.parts if p.role != "plant"]
+        conn = dict(zip(self.sc.agent_ids, self.conns, strict=True))
+        for part in self.parts:
+            if part.role != "agent":
+                continue
+            part.argv += ["--mavlink", conn[part.id]]
+            if a.arm or self.builtin:
+                part.argv.append("--arm")
+            if a.takeoff is not None:
+                part.argv += ["--takeoff", str(a.takeoff)]
+            if a.no_land:
+                part.argv.append("--no-land")
+
+    def run(self) -> int:
+        try:
+            if self.builtin:
+                # The vehicles are the physics: one level above the agents, like the plant.
+                rt = self.args.rt_priority + 1 if self.args.rt_priority else None
+                self.sims = start_vehicles(self.sc, self.plan, self.args.overrides, self.logs, rt)
+                self.conns = [vp.conn for vp in self.sims]
+            return super().run()
+        finally:
+            stop_vehicles(self.sims)
+
+    def write_processes(self) -> None:
+        super().write_processes()
+        if not self.sims:
+            return
+        from .common import write_json
+
+        path = self.out / "processes.json"
+        rows = json.loads(path.read_text())
+        rows += [
+            {"role": "vehicle", "id": vp.agent_id, "pid": vp.proc.pid, "conn": vp.conn}
+            for vp in self.sims
+        ]
+        write_json(path, rows)
+
+    def run_complete(self) -> bool:
+        # Done when every agent has exited (landed, or failed: its vehicle is in failsafe).
+        return all(p.exit_code is not None for p in self.parts if p.role == "agent")
+
+    def tolerate(self, part: Any) -> bool:
+        # The others are in the air: a failed part is named, never a reason to stop them.
+        key = (part.role, part.id, part.pid)
+        if key not in self.tolerated:
+            self.tolerated[key] = part.describe_exit()
+            print(
+                f"swarm run: {part.name} (pid {part.pid}) {part.describe_exit()}; the other "
+                "vehicles fly on",
+                file=sys.stderr,
+            )
+        return True
+
+    def finish(self) -> int:
+        from .common import fmt, write_json
+        from .processes import read_report
+
+        sc = self.sc
+        agents = {i: read_report(self.out, "agent", i) or {} for i in sc.agent_ids}
+        counters = {i: (r.get("counters") or self.health.get(i, {})) for i, r in agents.items()}
+        loops = {i: r.get("loop") or {} for i, r in agents.items()}
+        failed = [
+            {"role": p.role, "id": p.id, "pid": p.pid, "exit": p.describe_exit()}
+            for p in self.parts
+            if p.exit_code not in (0, None) and not p.stopped_by_us
+        ]
+        extra = {
+            "dt": sc.dt,
+            "vehicles": [
+                {
+                    "agent": i,
+                    "conn": c,
+                    "autopilot": (agents[i].get("vehicle") or {}).get("autopilot"),
+                    "landed": (agents[i].get("vehicle") or {}).get("landed"),
+                    "exit_code": agents[i].get("exit_code"),
+                }
+                for i, c in zip(sc.agent_ids, self.conns, strict=True)
+            ],
+            "builtin_sitl": self.builtin,
+            "per_agent": {str(i): counters[i] for i in sc.agent_ids},
+            "overruns": [int(loops[i].get("overruns", 0)) for i in sc.agent_ids],
+            "loop_jitter_us_p99": [loops[i].get("loop_jitter_us_p99") for i in sc.agent_ids],
+            "rejected_messages": [
+                int(counters[i].get("rejected_messages", 0)) for i in sc.agent_ids
+            ],
+            "processes": [
+                {"role": p.role, "id": p.id, "pid": p.pid, "exit_code": p.exit_code}
+                for p in self.parts
+            ],
+            "failed_parts": failed,
+            "recorded": self.recorder,
+            "listen": self.listen,
+            "ns": self.ns,
+            "overrides": list(self.args.overrides),
+        }
+        metrics = vehicle_metrics(sc, self.plan, self.out, self.mode, extra)
+        write_json(self.out / "metrics.json", metrics)
+        if self.args.json:
+            print(json.dumps(metrics, indent=2))
+        else:
+            print(f"{sc.name} (vehicles, {self.mode}): window {metrics['window']}")
+            print("agent  rms_tracking  rms_direct  max_abs_u  landed")
+            for k, i in enumerate(sc.agent_ids):
+                print(
+                    f"{i:>5}  {fmt(metrics['rms_tracking'][k]):>12}  "
+                    f"{fmt(metrics['rms_direct'][k]):>10}  {fmt(metrics['max_abs_u'][k]):>9}  "
+                    f"{extra['vehicles'][k]['landed']}"
+                )
+            if metrics["formation_ok"] is not None:
+                print(f"formation_ok: {metrics['formation_ok']}")
+            print(f"wrote {self.out}/metrics.json, vehicle-<i>.npz, processes.json, logs/")
+        if failed:
+            names = ", ".join(f"{f['role']} {f['id']} ({f['exit']})" for f in failed)
+            print(f"swarm run: failed during the flight: {names}", file=sys.stderr)
+            return 1
+        return 0
+
+
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
     sc = load_scenario(args)
-    from .vehicles import VehicleLauncher, uses_vehicles
-
     if uses_vehicles(sc, args):
         return VehicleLauncher(sc, args).run()
     return Launcher(sc, args).run()
