@@ -389,6 +389,7 @@ class VehicleAgentProcess(AgentProcess):
         self.reference = sc.leader()
         self.mission = LeaderTable(sc.n, sc.m)  # every agent watches the leader's liveness
         self.direct_steps = direct_steps(sc, self.plan)
+        self.zero_u = [0.0] * sc.m
         self.record = FlightRecord(self.steps + self.direct_steps)
         self.link: VehicleLink | None = None
         self.autopilot: str | None = None
@@ -640,7 +641,16 @@ class VehicleAgentProcess(AgentProcess):
             return
         # The vehicle's sample time in swarm time: the law knows how old its own state is.
         node.set_measurement(s.axis_major(), t - s.age, k)
-        self.pub_state.put(node.sense(t, k))
+        # The one agent step (bus.agent_step): deliver, the measurement policy, sense and the
+        # state on the wire (bus.state_every); its cmd comes back to _put_cmd, u goes below.
+        if self.agent.sense(k, t) < 0:  # older than staleness.measurement_timeout
+            c["stale_hold_steps"] += 1
+            link.hold("vehicle state stale")
+            self._set_mode(k, t, STALE_HOLD, "vehicle state stale")
+            u = node.controller.u
+            self.record.u[k] = u
+            self.pub_cmd.put(encode_cmd(self.id, self.cmd_seq.next(), t, k, list(u)))
+            return
         mission_ok = mslot.valid and t - mslot.stamp <= node.policy.leader_timeout
         if not self._warm(t):
             # Start the law only once every input is there: a neighbour appearing in the
@@ -657,7 +667,9 @@ class VehicleAgentProcess(AgentProcess):
         else:
             holds = node.hold_steps
             faults = node.controller.numeric_faults
-            u = node.step_law(t)
+            zeroed = c["cmd_invalid_zeroed"]
+            self.agent.act(k, t)  # the staleness policy, the law and the one check of u
+            u = node.controller.u if c["cmd_invalid_zeroed"] == zeroed else self.zero_u
             if node.hold_steps != holds or node.controller.numeric_faults != faults:
                 c["law_hold_steps"] += 1
                 link.hold("consensus inputs stale")
@@ -670,6 +682,9 @@ class VehicleAgentProcess(AgentProcess):
                 self._set_mode(k, t, LAW_HOLD, "consensus output refused")
         self.record.u[k] = u
         self.pub_cmd.put(encode_cmd(self.id, self.cmd_seq.next(), t, k, list(u)))
+
+    def _put_cmd(self, payload: bytes) -> None:
+        """The agent step's cmd: u leaves by the vehicle link; the cmd is published below."""
 
     def _warm(self, t: float) -> bool:
         """Every neighbour and (if b_i > 0) the leader heard at least once, or 1 s has passed."""
