@@ -725,11 +725,14 @@ class FaultPlan:
 
     def link(self, sender: int, receiver: int) -> LinkChannel:
         """The channel of sender -> receiver (created once, then the same object)."""
+        if not (_is_node_id(sender) and _is_node_id(receiver)):
+            raise ValueError(f"link ids must be ints >= 0, got {sender!r} -> {receiver!r}")
+        return self._channel(sender, receiver)
+
+    def _channel(self, sender: int, receiver: int) -> LinkChannel:
         key = (sender, receiver)
         channel = self._channels.get(key)
         if channel is None:
-            if not (_is_link_end(sender) and _is_link_end(receiver)):
-                raise ValueError(f"link ids must be ints >= 0, got {sender!r} -> {receiver!r}")
             specs = [spec for spec in self.specs if spec.matches(sender, receiver)]
             if specs:
                 channel = _FaultyLinkChannel(sender, receiver, specs, self.seed)
@@ -742,9 +745,15 @@ class FaultPlan:
         """A plant link (one end ``PLANT_ID``): its channel if a ``plant`` table matches it,
         else a pass-through that is not listed in ``counters`` (runs without plant faults
         report the links they always did)."""
+        if (sender == PLANT_ID) == (receiver == PLANT_ID) or not (
+            _is_link_end(sender) and _is_link_end(receiver)
+        ):
+            raise ValueError(
+                f"a plant link has the plant at one end, got {sender!r} -> {receiver!r}"
+            )
         if not any(spec.matches(sender, receiver) for spec in self.specs):
             return LinkChannel(sender, receiver)
-        return self.link(sender, receiver)
+        return self._channel(sender, receiver)
 
     def counters(self) -> dict[str, dict[str, int | float]]:
         """``{"<sender>-><receiver>": {...}}`` for every link used, JSON-serialisable

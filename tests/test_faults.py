@@ -651,3 +651,27 @@ def test_cli_faults_without_effect_is_empty_and_bad_flags_are_named():
         cli_faults(loss="110%")
     with pytest.raises(ValueError, match="--jitter"):
         cli_faults(jitter="fast")
+
+
+def test_plant_tables_touch_only_the_plant_links_and_the_bus_tables_never_do():
+    from bus.faults import PLANT_ID, cli_plant_faults
+
+    tables = cli_faults("5ms", None, "10%") + cli_plant_faults(meas_loss="4%", cmd_latency="1ms")
+    plan = FaultPlan.from_config(tables, 1)
+    assert plan.link(1, 2).passthrough is False  # the bus table
+    meas, cmd = plan.plant_link(PLANT_ID, 3), plan.plant_link(3, PLANT_ID)
+    assert not meas.passthrough and not cmd.passthrough
+    only_bus = FaultPlan.from_config(cli_faults("5ms", None, "10%"), 1)
+    assert only_bus.plant_link(PLANT_ID, 3).passthrough  # "*" is the bus only
+    assert "plant->3" not in only_bus.counters()
+    assert {"plant->3", "3->plant", "1->2"} <= set(plan.counters())
+    narrowed = FaultPlan.from_config([{"plant": "meas", "agents": [2], "loss": 1.0}])
+    assert narrowed.plant_link(PLANT_ID, 3).passthrough
+    assert not narrowed.plant_link(PLANT_ID, 2).passthrough
+    assert narrowed.plant_link(2, PLANT_ID).passthrough  # meas only, not cmd
+    with pytest.raises(ValueError, match="plant must be one of"):
+        FaultPlan.from_config([{"plant": "up", "loss": 0.1}])
+    with pytest.raises(ValueError, match="links is not used with plant"):
+        FaultPlan.from_config([{"plant": "meas", "links": "*", "loss": 0.1}])
+    with pytest.raises(ValueError, match="plant at one end"):
+        plan.plant_link(1, 2)

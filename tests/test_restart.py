@@ -249,7 +249,7 @@ def test_a_killed_realtime_agent_is_restarted_and_the_swarm_reconverges(tmp_path
     # The restarted agent reconverges: it rejoins along a 2 s trajectory (firmware_py.agent),
     # so over [7, 8] s it is back at the swarm's own level (which at dt = 2 ms is still
     # ~1e-2 .. 1e-4 from the initial transient): measured 2.1e-3 for real, 1.4e-6 .. 2e-4
-    # emulated (sitl.restart). Restarted with the paper's law from where the failsafe left
+    # emulated (swarm sim --outage). Restarted with the paper's law from where the failsafe left
     # the vehicle (error ~2) it was 0.3 for real and 0.24 .. 1.3 emulated, which fails.
     from sitl.simulator import Trace
 

@@ -79,7 +79,7 @@ from firmware_py.loop import FixedStepLoop
 from sitl.failsafe import scenario_failsafe
 from sitl.metrics import DIVERGENCE_BOUND
 from sitl.plant import Plant
-from sitl.scenario import Scenario
+from sitl.scenario import BUS_KEYS, Scenario
 from sitl.simulator import Trace, trace_metrics
 
 from .fastpath import PolledInbox
@@ -88,8 +88,6 @@ from .lockstep_inbox import LockstepInbox
 log = logging.getLogger("swarm.process")
 
 MODES = ("lockstep", "realtime")
-# The scenario's [bus] table: defaults under the CLI flags of every process and of swarm run.
-BUS_KEYS = ("listen", "connect", "ns", "mode", "state_every")
 CLOCKS = ("monotonic", "realtime")
 EXIT_OK = 0
 EXIT_PEER_GONE = 3  # a part this process depends on went away (a consequence, not a cause)
@@ -179,10 +177,7 @@ def parse_t0(text: str | None) -> tuple[int | None, bool]:
 
 def options_from_args(sc: Scenario, args: argparse.Namespace) -> ProcessOptions:
     """CLI flags first, then the scenario's ``[bus]`` table (listen, connect, ns, mode)."""
-    table = sc.bus
-    unknown = sorted(set(table) - set(BUS_KEYS))
-    if unknown:
-        raise ValueError(f"bus: unknown key(s) {unknown}; known: {sorted(BUS_KEYS)}")
+    table = sc.bus  # its keys and state_every are validated when the scenario loads
     mode = args.mode or table.get("mode", "lockstep")
     if mode not in MODES:
         raise ValueError(f"mode {mode!r}: must be one of {MODES} (--mode or bus.mode)")
@@ -214,14 +209,8 @@ def options_from_args(sc: Scenario, args: argparse.Namespace) -> ProcessOptions:
         phase_s=ProcessOptions.phase_s if getattr(args, "phase", None) is None else args.phase,
         rt_priority=args.rt_priority or None,
         secure=Path(args.secure) if getattr(args, "secure", None) else None,
-        state_every=_state_every(table.get("state_every", 1)),
+        state_every=sc.state_every,
     )
-
-
-def _state_every(value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 1000:
-        raise ValueError(f"bus.state_every must be an int in 1..1000, got {value!r}")
-    return value
 
 
 def add_process_args(p: argparse.ArgumentParser) -> None:
@@ -666,7 +655,7 @@ class PlantProcess(_Part):
         self.last_cmd_step = [-1] * N
         self.diverged = False
         self.counters.update({"cmd_stale": 0, "cmd_duplicate": 0, "cmd_late_steps": 0})
-        # Realtime: the vehicle's own hold when its agent's cmds stop (tools/supervise.py).
+        # Realtime: the vehicle's own hold when its agent's cmds stop (sitl/failsafe.py).
         self.failsafe = scenario_failsafe(sc)
         self.wall_s = 0.0
         self.publishers: dict[int, Any] = {}

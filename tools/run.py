@@ -56,7 +56,6 @@ from .common import (
     write_json,
 )
 from .processes import (
-    BUS_KEYS,
     EXIT_PEER_GONE,
     MODES,
     PARENT_ENV,
@@ -255,9 +254,6 @@ class Launcher:
         self.mode = args.mode or sc.bus.get("mode", "lockstep")
         if self.mode not in MODES:
             raise ValueError(f"mode {self.mode!r}: must be one of {MODES} (--mode or bus.mode)")
-        unknown = sorted(set(sc.bus) - set(BUS_KEYS))
-        if unknown:
-            raise ValueError(f"bus: unknown key(s) {unknown}; known: {sorted(BUS_KEYS)}")
         self.ns = keys.validate_ns(args.ns or sc.bus.get("ns", keys.DEFAULT_NS))
         self.parts: list[Part] = []
         self.health: dict[int, dict[str, Any]] = {}
