@@ -10,7 +10,9 @@ Sections (keys in docs/performance.md):
 * loop: ``FixedStepLoop`` jitter at 1 kHz with the agent step inside vs sleep only;
 * lockstep / in-process real-time factors of paper case 1 (and a profile of the latter);
 * the largest ring-plus-chords swarm that runs in real time at 1 kHz, its CPU per agent
-  process, and the CPU of a bare Zenoh process with the same message rates.
+  process, and the CPU of a bare Zenoh process with the same message rates;
+* ardupilot: quad_formation flown on four real ArduCopter SITL vehicles, when
+  ``ARDUPILOT_SITL`` names one (tools/bench_ardupilot.py); skipped with the reason otherwise.
 
 Measurements that need a process of their own run in ``tools.bench_workers``.
 """
@@ -1021,7 +1023,9 @@ def bench_codec(repeat: int = 5, number: int = 20_000) -> dict[str, Any]:
 
 # -- the run ----------------------------------------------------------------------------------
 
-SECTION_NAMES = ("firmware", "codec", "bus", "loop", "inproc", "lockstep", "swarm", "bare")
+SECTION_NAMES = (
+    "firmware", "codec", "bus", "loop", "inproc", "lockstep", "swarm", "bare", "ardupilot"
+)  # fmt: skip
 
 
 def collect(
@@ -1082,6 +1086,10 @@ def collect(
                 )
             elif name == "bare":
                 results.update(bench_bare_zenoh(sizes))
+            elif name == "ardupilot":
+                from .bench_ardupilot import bench_ardupilot
+
+                results.update(bench_ardupilot(tmp))
             results.setdefault("section_wall_s", {})[name] = time.monotonic() - t_section
             done[0] += 1
     results["machine"]["loadavg_end"] = list(os.getloadavg())

@@ -442,6 +442,7 @@ class VehicleAgentProcess(AgentProcess):
         self.reference = sc.leader()
         self.mission = LeaderTable(sc.n, sc.m)  # every agent watches the leader's liveness
         self.direct_steps = direct_steps(sc, self.plan)
+        self.zero_u = [0.0] * sc.m
         self.record = FlightRecord(self.steps + self.direct_steps)
         self.link: VehicleLink | None = None
         self.autopilot: str | None = None
@@ -748,7 +749,16 @@ class VehicleAgentProcess(AgentProcess):
         if law is None:
             law = s
         node.set_measurement(law.axis_major(), t - law.age, k)
-        self.pub_state.put(node.sense(t, k))
+        # The one agent step (bus.agent_step): deliver, the measurement policy, sense and the
+        # state on the wire (bus.state_every); its cmd comes back to _put_cmd, u goes below.
+        if self.agent.sense(k, t) < 0:  # older than staleness.measurement_timeout
+            c["stale_hold_steps"] += 1
+            link.hold("vehicle state stale")
+            self._set_mode(k, t, STALE_HOLD, "vehicle state stale")
+            u = node.controller.u
+            self.record.u[k] = u
+            self.pub_cmd.put(encode_cmd(self.id, self.cmd_seq.next(), t, k, list(u)))
+            return
         mission_ok = mslot.valid and t - mslot.stamp <= node.policy.leader_timeout
         if not self._warm(t):
             # Start the law only once every input is there: a neighbour appearing in the
@@ -765,7 +775,9 @@ class VehicleAgentProcess(AgentProcess):
         else:
             holds = node.hold_steps
             faults = node.controller.numeric_faults
-            u = node.step_law(t)
+            zeroed = c["cmd_invalid_zeroed"]
+            self.agent.act(k, t)  # the staleness policy, the law and the one check of u
+            u = node.controller.u if c["cmd_invalid_zeroed"] == zeroed else self.zero_u
             if node.hold_steps != holds or node.controller.numeric_faults != faults:
                 c["law_hold_steps"] += 1
                 link.hold("consensus inputs stale")
@@ -824,6 +836,9 @@ class VehicleAgentProcess(AgentProcess):
             self.counters["formation_faults"] += 1
             log.error("agent %d: formation fault: %s; holding", self.id, self.fault)
         return self.fault is not None
+
+    def _put_cmd(self, payload: bytes) -> None:
+        """The agent step's cmd: u leaves by the vehicle link; the cmd is published below."""
 
     def _warm(self, t: float) -> bool:
         """Every neighbour and (if b_i > 0) the leader heard at least once, or 1 s has passed."""
@@ -1226,202 +1241,3 @@ def formation_ok(
         if any(v > plan.max_ratio_direct * d for v, d in zip(tracking, direct, strict=True)):
             return False
     return True
-
-
-# -- swarm run with vehicles ------------------------------------------------------------------
-
-
-def add_run_args(p: argparse.ArgumentParser) -> None:
-    """The vehicle flags of ``swarm run``."""
-    g = p.add_argument_group("vehicles (scenarios with a [vehicles] table)")
-    g.add_argument(
-        "--vehicles",
-        default=None,
-        metavar="CONN,...",
-        help="fly these running vehicles (one MAVLink connection per agent, in [[agents]] "
-        "order) instead of starting the built-in vehicle SITLs",
-    )
-    _add_flight_args(g)
-
-
-def uses_vehicles(sc: Scenario, args: argparse.Namespace) -> bool:
-    return has_vehicles(sc) or bool(getattr(args, "vehicles", None))
-
-
-def parse_vehicles(text: str, ids: Sequence[int]) -> list[str]:
-    conns = [c.strip() for c in text.split(",") if c.strip()]
-    if len(conns) != len(ids):
-        raise ValueError(
-            f"--vehicles lists {len(conns)} connection(s) for {len(ids)} agents "
-            f"(one per agent, in [[agents]] order: {', '.join(map(str, ids))})"
-        )
-    return conns
-
-
-def _launcher_base() -> type:
-    from .run import Launcher
-
-    return Launcher
-
-
-class VehicleLauncher(_launcher_base()):  # type: ignore[misc]
-    """``swarm run`` for vehicles: SITLs (or ``--vehicles``), recorder, leader, agents; no plant."""
-
-    def __init__(self, sc: Scenario, args: argparse.Namespace) -> None:
-        mode = args.mode or sc.bus.get("mode")
-        if mode not in (None, "realtime"):
-            raise ValueError(f"vehicles fly in realtime: --mode {mode} is not possible")
-        args.mode = "realtime"
-        super().__init__(sc, args)
-        self.plan = vehicle_plan(sc)
-        self.builtin = not getattr(args, "vehicles", None)
-        self.conns: list[str] = []
-        if not self.builtin:
-            self.conns = parse_vehicles(args.vehicles, sc.agent_ids)
-        elif any(self.plan.vehicles[i].conn for i in sc.agent_ids):
-            missing = [i for i in sc.agent_ids if not self.plan.vehicles[i].conn]
-            if missing:
-                raise ValueError(f"agents {missing} have no vehicle.conn (give all, or none)")
-            self.builtin = False
-            self.conns = [str(self.plan.vehicles[i].conn) for i in sc.agent_ids]
-        self.sims: list[VehicleProc] = []
-        self.tolerated: dict[tuple[str, int, int], str] = {}
-        # A vehicle agent is up once its vehicle is in the air: a cold EKF start, arming and
-        # the climb all come before its liveliness.
-        climb_s = 3.0 * (args.takeoff if args.takeoff is not None else self.plan.takeoff_m)
-        args.startup_timeout = max(
-            args.startup_timeout, self.plan.connect_timeout_s + climb_s + 30.0
-        )
-
-    def startup_text(self) -> str:
-        stages = []
-        for i in self.sc.agent_ids:
-            try:
-                stage = (self.logs / STAGE_NAME.format(id=i)).read_text().strip()
-            except OSError:
-                stage = "connecting"
-            stages.append(f"{i}: {stage}")
-        return "vehicles " + " | ".join(stages)
-
-    def build_parts(self) -> None:
-        super().build_parts()
-        a = self.args
-        self.parts = [p for p in self.parts if p.role != "plant"]
-        conn = dict(zip(self.sc.agent_ids, self.conns, strict=True))
-        for part in self.parts:
-            if part.role != "agent":
-                continue
-            part.argv += ["--mavlink", conn[part.id]]
-            if a.arm or self.builtin:
-                part.argv.append("--arm")
-            if a.takeoff is not None:
-                part.argv += ["--takeoff", str(a.takeoff)]
-            if a.no_land:
-                part.argv.append("--no-land")
-
-    def run(self) -> int:
-        try:
-            if self.builtin:
-                # The vehicles are the physics: one level above the agents, like the plant.
-                rt = self.args.rt_priority + 1 if self.args.rt_priority else None
-                self.sims = start_vehicles(self.sc, self.plan, self.args.overrides, self.logs, rt)
-                self.conns = [vp.conn for vp in self.sims]
-            return super().run()
-        finally:
-            stop_vehicles(self.sims)
-
-    def write_processes(self) -> None:
-        super().write_processes()
-        if not self.sims:
-            return
-        from .common import write_json
-
-        path = self.out / "processes.json"
-        rows = json.loads(path.read_text())
-        rows += [
-            {"role": "vehicle", "id": vp.agent_id, "pid": vp.proc.pid, "conn": vp.conn}
-            for vp in self.sims
-        ]
-        write_json(path, rows)
-
-    def run_complete(self) -> bool:
-        # Done when every agent has exited (landed, or failed: its vehicle is in failsafe).
-        return all(p.exit_code is not None for p in self.parts if p.role == "agent")
-
-    def tolerate(self, part: Any) -> bool:
-        # The others are in the air: a failed part is named, never a reason to stop them.
-        key = (part.role, part.id, part.pid)
-        if key not in self.tolerated:
-            self.tolerated[key] = part.describe_exit()
-            print(
-                f"swarm run: {part.name} (pid {part.pid}) {part.describe_exit()}; the other "
-                "vehicles fly on",
-                file=sys.stderr,
-            )
-        return True
-
-    def finish(self) -> int:
-        from .common import fmt, write_json
-        from .processes import read_report
-
-        sc = self.sc
-        agents = {i: read_report(self.out, "agent", i) or {} for i in sc.agent_ids}
-        counters = {i: (r.get("counters") or self.health.get(i, {})) for i, r in agents.items()}
-        loops = {i: r.get("loop") or {} for i, r in agents.items()}
-        failed = [
-            {"role": p.role, "id": p.id, "pid": p.pid, "exit": p.describe_exit()}
-            for p in self.parts
-            if p.exit_code not in (0, None) and not p.stopped_by_us
-        ]
-        extra = {
-            "dt": sc.dt,
-            "vehicles": [
-                {
-                    "agent": i,
-                    "conn": c,
-                    "autopilot": (agents[i].get("vehicle") or {}).get("autopilot"),
-                    "landed": (agents[i].get("vehicle") or {}).get("landed"),
-                    "exit_code": agents[i].get("exit_code"),
-                }
-                for i, c in zip(sc.agent_ids, self.conns, strict=True)
-            ],
-            "builtin_sitl": self.builtin,
-            "per_agent": {str(i): counters[i] for i in sc.agent_ids},
-            "overruns": [int(loops[i].get("overruns", 0)) for i in sc.agent_ids],
-            "loop_jitter_us_p99": [loops[i].get("loop_jitter_us_p99") for i in sc.agent_ids],
-            "rejected_messages": [
-                int(counters[i].get("rejected_messages", 0)) for i in sc.agent_ids
-            ],
-            "processes": [
-                {"role": p.role, "id": p.id, "pid": p.pid, "exit_code": p.exit_code}
-                for p in self.parts
-            ],
-            "failed_parts": failed,
-            "recorded": self.recorder,
-            "listen": self.listen,
-            "ns": self.ns,
-            "overrides": list(self.args.overrides),
-        }
-        metrics = vehicle_metrics(sc, self.plan, self.out, self.mode, extra)
-        write_json(self.out / "metrics.json", metrics)
-        if self.args.json:
-            print(json.dumps(metrics, indent=2))
-        else:
-            print(f"{sc.name} (vehicles, {self.mode}): window {metrics['window']}")
-            print("agent  rms_tracking  rms_direct  max_abs_u  landed")
-            for k, i in enumerate(sc.agent_ids):
-                print(
-                    f"{i:>5}  {fmt(metrics['rms_tracking'][k]):>12}  "
-                    f"{fmt(metrics['rms_direct'][k]):>10}  {fmt(metrics['max_abs_u'][k]):>9}  "
-                    f"{extra['vehicles'][k]['landed']}"
-                )
-            for i, why in metrics["formation_faults"].items():
-                print(f"agent {i}: FORMATION FAULT, vehicle held: {why}")
-            if metrics["formation_ok"] is not None:
-                print(f"formation_ok: {metrics['formation_ok']}")
-            print(f"wrote {self.out}/metrics.json, vehicle-<i>.npz, processes.json, logs/")
-        if failed:
-            names = ", ".join(f"{f['role']} {f['id']} ({f['exit']})" for f in failed)
-            print(f"swarm run: failed during the flight: {names}", file=sys.stderr)
-            return 1
-        return 0
