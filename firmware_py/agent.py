@@ -94,7 +94,10 @@ class AgentController:
         k2, w2, p2, k02 = params.K[1], params.omega[1], params.p[1], params.K0[1]
         k_max = sampled_gain_cap(params.a, dt)  # as the law's gain (BarrierConsensusLaw)
         self.dobs = [
-            DisturbanceObserver(k2, w2, p2, k02, params.a, sd0[a], k_max) for a in range(m)
+            DisturbanceObserver(
+                k2, w2, p2, k02, params.a, sd0[a], k_max, params.discretisation == "implicit"
+            )
+            for a in range(m)
         ]
         self.observers: list[CascadedHighGainObserver | PlainHighGainObserver] = []
         if measurement == "output":

@@ -30,6 +30,8 @@ shape where the sampled loop can follow it.
 
 from __future__ import annotations
 
+import math
+
 ADAPTIVE = 0
 BARRIER = 1
 
@@ -125,3 +127,62 @@ class BarrierAdaptiveGain:
         self._last_sigma = sigma
         self._started = True
         return self.gain
+
+    def implicit_update(self, z: float, dt: float) -> float:
+        """The implicit (backward Euler) step of sigma' = -K(t, sigma) Sgn(sigma) + delta.
+
+        ``z`` is sigma one step ahead if the switching term did nothing this step
+        (the caller's prediction, delta included); the step solves
+
+            sigma+ = z - dt K(sigma+) Sgn(sigma+),   Sgn(0) = [-1, 1] (set-valued)
+
+        for sigma+ and returns it; the correction the caller applies is z - sigma+.
+        With K evaluated at sigma+ (not at the sample before, as ``update`` does):
+
+        * adaptive phase, (8) with K_a(k) = K_a(k-1) + dt K_bar |sigma+|: if
+          |z| <= dt K_a(k-1), sigma+ = 0 -- sigma reaches zero within the step,
+          which is t_bar, and the barrier phase starts; else
+          |sigma+| = (|z| - dt K_a(k-1)) / (1 + dt^2 K_bar);
+        * barrier phase, (5): |sigma+| + dt omega p / (omega - |sigma+|) = |z| has,
+          for |z| > dt p, exactly one root in (0, omega) (the left side runs from
+          dt p to infinity there), the smaller root of
+          r^2 - (omega + |z|) r + omega (|z| - dt p) = 0; for |z| <= dt p, sigma+ = 0.
+
+        So sigma+ is inside the barrier for every z: (5) is never evaluated at or
+        past omega, no cap is needed, and the correction is at most |z| (no gain
+        sampled next to the wall can throw the loop). Obeid et al.'s continuous
+        argument is kept step by step: zero is reached in finitely many steps (each
+        adaptive step takes dt K_a >= dt K_a(0) off |sigma| until it fits), and from
+        then on |sigma+| < omega.
+        """
+        mag = z if z >= 0.0 else -z
+        p, omega = self.p, self.omega
+        if self.phase == BARRIER:
+            step = dt * p
+            if mag <= step:
+                self.gain = p
+                self._last_sigma = 0.0
+                return 0.0
+            # Product of the roots over the larger one: no cancellation for large |z|.
+            r = (
+                2.0
+                * omega
+                * (mag - step)
+                / (omega + mag + math.sqrt((omega - mag) * (omega - mag) + 4.0 * omega * step))
+            )
+            if r >= omega:  # only by rounding, for |z| >> omega
+                r = math.nextafter(omega, 0.0)
+            self.gain = omega * p / (omega - r)
+        else:
+            step = dt * self.gain
+            self._started = True
+            if mag <= step:
+                self.phase = BARRIER
+                self.gain = p  # K_b(0) = p (5)
+                self._last_sigma = 0.0
+                return 0.0
+            r = (mag - step) / (1.0 + dt * dt * self.rate)
+            self.gain += dt * self.rate * r
+        sigma = r if z >= 0.0 else -r
+        self._last_sigma = sigma
+        return sigma

@@ -490,6 +490,12 @@ def _taylor_at(v: list[float], length: int, tau: float, k: int) -> float:
 
 _tanh = math.tanh
 
+# Steps ahead at which the implicit chi is evaluated (docs/controller.md, "Sampled-data
+# form"): its gain on e^(n-1) is at most 1 / (H dt), so the Remark 5 coupling through
+# the neighbours' inputs (eigenvalue -0.83 on the paper's graph) stays contracting for
+# H > 0.83 / (1 - 0.83) ~ 5. Measured on paper case 1: H = 1, 4, 8, 11, 16 gave 3.3e-5,
+# 2.7e-6, 2.9e-7, 6.0e-7, 1.4e-6 at 1 ms and -, 2.7e-2, 2.0e-3, 4.3e-3, 1.0e-2 at 10 ms.
+CHI_HORIZON_STEPS = 8
 RATE_SPAN = 0.004  # s between the leader samples differenced for y0^(n+1)
 
 
@@ -626,7 +632,23 @@ class _ConsensusLaw:
 class BarrierConsensusLaw(_ConsensusLaw):
     """(19)-(25): the distributed finite-time adaptive consensus tracking law, one axis."""
 
-    __slots__ = ("gain", "u_s", "sd_prev", "s", "chi", "_started", "_beta", "_a")
+    __slots__ = (
+        "gain",
+        "u_s",
+        "sd_prev",
+        "s",
+        "chi",
+        "_started",
+        "_beta",
+        "_a",
+        "implicit",
+        "sigma_next",
+        "_dhat_prev",
+        "_c",
+        "_gam",
+        "_gam_dt",
+        "chi_iterations",
+    )
 
     def __init__(
         self,
@@ -648,11 +670,20 @@ class BarrierConsensusLaw(_ConsensusLaw):
         )
         self._beta = params.beta
         self._a = params.a
+        self.implicit = params.discretisation == "implicit"
+        # Implicit chi: e at the end of the step, e+ = c + gam w (the chain's exact
+        # discretisation with e^(n) = w held), c and gam per step (dt may vary).
+        self._c = [0.0] * self.n
+        self._gam = [0.0] * self.n
+        self._gam_dt = math.nan
+        self.chi_iterations = 0
         self.reset()
 
     def reset(self) -> None:
         self.errors.reset()
         self.gain.reset()
+        self.sigma_next = 0.0
+        self._dhat_prev = 0.0
         self.u_s = 0.0  # (21): u_s(0) = 0
         self.sd_prev = 0.0
         self.s = 0.0
@@ -674,14 +705,17 @@ class BarrierConsensusLaw(_ConsensusLaw):
     ) -> float:
         errors = self.errors
         e = errors.update(x, nu_own, slots, leader, now)
-        chi = 0.0
-        for ek, ak, bk in zip(e, self._alpha, self._beta, strict=True):  # (20), sig inlined
-            if ek > 0.0:
-                chi += ak * ek**bk
-            elif ek < 0.0:
-                chi += ak * -((-ek) ** bk)
-            else:
-                chi += ak * 0.0
+        if self.implicit:
+            chi = self._chi_implicit(e, errors.step_dt * CHI_HORIZON_STEPS)
+        else:
+            chi = 0.0
+            for ek, ak, bk in zip(e, self._alpha, self._beta, strict=True):  # (20), sig inlined
+                if ek > 0.0:
+                    chi += ak * ek**bk
+                elif ek < 0.0:
+                    chi += ak * -((-ek) ** bk)
+                else:
+                    chi += ak * 0.0
         # (24)-(25): s = (h[k] - h[k-1]) / dt with h = e^(n-1) + int chi + s_d, where
         # e^(n-1)[k-1] is recomputed from this step's samples (ConsensusErrors).
         dt = errors.step_dt  # dt, or the real interval after skipped periods
@@ -698,10 +732,28 @@ class BarrierConsensusLaw(_ConsensusLaw):
             s += errors.nu_change
         else:
             s = 0.0
-        k_s = self.gain.update(s, dt) if started else self.gain.gain
-        u_s = self.u_s - dt * k_s * _tanh(self._a * s)  # (21), smoothed sgn (note 4)
-        self.u_s = u_s
         deg = errors.deg_now
+        if self.implicit:
+            # s is the mean of s(t) over the last step, when u_s[k-1] was applied, and
+            # s = u_s + (D - 1)(d - d_hat) + (what the law cannot cancel), from (19),
+            # (24) and s_d' = d_hat - d. Over the next step, with u_s unchanged, s
+            # would be s plus the change of d_hat this agent just made: that is z.
+            # (21) is then stepped at the end of the step (implicit Euler, Sgn
+            # set-valued; BarrierAdaptiveGain.implicit_update), u_s[k] - u_s[k-1] =
+            # sigma+ - z = -dt K(sigma+) Sgn(sigma+).
+            if started:
+                z = s - (deg - 1.0) * (d_hat - self._dhat_prev)
+                sigma_next = self.gain.implicit_update(z, dt)
+                u_s = self.u_s + (sigma_next - z)
+            else:
+                sigma_next = 0.0
+                u_s = self.u_s
+            self._dhat_prev = d_hat
+            self.sigma_next = sigma_next
+        else:
+            k_s = self.gain.update(s, dt) if started else self.gain.gain
+            u_s = self.u_s - dt * k_s * _tanh(self._a * s)  # (21), smoothed sgn (note 4)
+        self.u_s = u_s
         u = (self.b * errors.y0n + errors.nu_sum - deg * (d_hat + f) - chi + u_s) / (
             deg * g
         )  # (19)
@@ -711,6 +763,84 @@ class BarrierConsensusLaw(_ConsensusLaw):
         self.u = u
         self._started = True
         return u
+
+    def _chi_implicit(self, e: Sequence[float], dt: float) -> float:
+        """chi of (20) where e^(n) = -chi(e) held from now takes e after ``dt``.
+
+        The law calls it with dt = H steps (``CHI_HORIZON_STEPS``); H = 1 is the
+        implicit Euler step of e^(n) = -chi(e).
+
+        On the sliding surface (24) the error obeys e^(n) = -chi(e). Held over the
+        step, chi(e[k]) is evaluated where the sig(.)^beta of (20) have unbounded
+        slope (at e^(k) = 0), so the sampled loop chatters there. Instead chi is
+        taken at the state the step ends in, e+ = c + gam w with w = e^(n) held
+        (c_k = sum_m e^(k+m) dt^m / m!, gam_k = dt^(n-k) / (n-k)!), and
+        w = -chi(e+(w)) is solved: F(w) = w + chi(c + gam w) is strictly increasing
+        (gam > 0, sig increasing), so the root is unique, and it lies between 0 and
+        -chi(c). This is the consistent (implicit) discretisation of a homogeneous
+        finite-time system (Polyakov, Efimov, Brogliato, SIAM J. Control Optim.
+        2019): it keeps the origin's finite-time stability step by step.
+        Over H > 1 steps it is the same implicit step with a longer stride, which
+        bounds the gain from e^(n-1) to chi by 1 / (H dt) instead of 1 / dt.
+        Bracketed Newton; returns chi = -w (what the step applies).
+        """
+        n, c, gam = self.n, self._c, self._gam
+        if dt != self._gam_dt:
+            for k in range(n):
+                gam[k] = dt ** (n - k) / math.factorial(n - k)
+            self._gam_dt = dt
+        for k in range(n):
+            acc = e[n - 1]
+            for m in range(n - 1, k, -1):  # Horner in dt: sum_m e^(k+m) dt^m / m!
+                acc = e[m - 1] + acc * dt / (m - k)
+            c[k] = acc
+        alpha, beta = self._alpha, self._beta
+        chi0 = 0.0
+        for k in range(n):
+            ck = c[k]
+            if ck > 0.0:
+                chi0 += alpha[k] * ck ** beta[k]
+            elif ck < 0.0:
+                chi0 -= alpha[k] * (-ck) ** beta[k]
+        if chi0 == 0.0:
+            self.chi_iterations = 0
+            return 0.0
+        lo, hi = (-chi0, 0.0) if chi0 > 0.0 else (0.0, -chi0)
+        w = -chi0 * 0.5
+        tol = 1e-13 * (1.0 + abs(chi0))
+        it = 0
+        while it < 100:
+            it += 1
+            f = w
+            df = 1.0
+            for k in range(n):
+                v = c[k] + gam[k] * w
+                if v > 0.0:
+                    pw = v ** beta[k]
+                    f += alpha[k] * pw
+                    df += alpha[k] * beta[k] * gam[k] * pw / v
+                elif v < 0.0:
+                    pw = (-v) ** beta[k]
+                    f -= alpha[k] * pw
+                    df += alpha[k] * beta[k] * gam[k] * pw / -v
+                else:
+                    df = math.inf
+            if f > 0.0:
+                hi = w
+            elif f < 0.0:
+                lo = w
+            else:
+                break
+            step = f / df
+            nxt = w - step
+            if not lo < nxt < hi:
+                nxt = 0.5 * (lo + hi)
+            if abs(nxt - w) <= tol or hi - lo <= tol:
+                w = nxt
+                break
+            w = nxt
+        self.chi_iterations = it
+        return -w
 
 
 class LinearConsensusLaw(_ConsensusLaw):

@@ -16,6 +16,10 @@ import numpy as np
 
 LAWS = ("barrier", "linear")
 COMPENSATIONS = ("none", "predict", "observer", "default")
+# How the continuous-time law is sampled (docs/controller.md, "Sampled-data form"):
+# "paper" is forward Euler of (21), (22), (27)-(29) with tanh(a s), as printed;
+# "implicit" solves the switching term and the barrier gain at the end of the step.
+DISCRETISATIONS = ("implicit", "paper")
 
 
 class ParameterError(ValueError):
@@ -93,13 +97,26 @@ class ControllerParams:
     p: tuple[float, float] = (5.0, 5.0)
     a: float = 100.0
     compensation: str = "default"
+    discretisation: str = "implicit"
 
     @classmethod
     def from_mapping(cls, n: int, table: Mapping[str, Any]) -> ControllerParams:
         """Build from a scenario's ``[controller]`` table (``beta`` or ``beta_n``)."""
         if not isinstance(n, int) or isinstance(n, bool) or n < 1:
             raise ParameterError(f"model order n must be an int >= 1, got {n!r}")
-        known = {"law", "alpha", "beta", "beta_n", "K", "K0", "omega", "p", "a", "compensation"}
+        known = {
+            "law",
+            "alpha",
+            "beta",
+            "beta_n",
+            "K",
+            "K0",
+            "omega",
+            "p",
+            "a",
+            "compensation",
+            "discretisation",
+        }
         unknown = sorted(set(table) - known)
         if unknown:
             raise ParameterError(f"controller: unknown key(s) {unknown}; known: {sorted(known)}")
@@ -130,6 +147,7 @@ class ControllerParams:
             p=_pair("controller.p", table.get("p", 5.0)),
             a=_positive("controller.a", table.get("a", 100.0)),
             compensation=comp,
+            discretisation=table.get("discretisation", "implicit"),
         )
 
     def __post_init__(self) -> None:
@@ -141,6 +159,11 @@ class ControllerParams:
         if self.compensation not in COMPENSATIONS:
             raise ParameterError(
                 f"controller.compensation must be one of {COMPENSATIONS}, got {self.compensation!r}"
+            )
+        if self.discretisation not in DISCRETISATIONS:
+            raise ParameterError(
+                f"controller.discretisation must be one of {DISCRETISATIONS}, "
+                f"got {self.discretisation!r}"
             )
         _vector("controller.alpha", self.alpha, n)
         _vector("controller.beta", self.beta, n)

@@ -23,6 +23,8 @@ OBSERVER = ObserverParams.from_mapping(
 
 def params(n: int = 3, **changes) -> ControllerParams:
     table = dict(TABLE1) if n == 3 else {"alpha": [4.0, 4.0], "beta_n": 0.5}
+    # These pin the paper's sampling (forward Euler, tanh): issue 17 made another the default.
+    table["discretisation"] = "paper"
     table.update(changes)
     return ControllerParams.from_mapping(n, table)
 

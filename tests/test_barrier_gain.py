@@ -220,3 +220,33 @@ def test_a_constant_gain_below_delta_max_does_not_converge():
         sigma += DT * (-1.0 * math.tanh(100.0 * sigma) + delta)
         tail.append(abs(sigma))
     assert max(tail[-5000:]) > OMEGA
+
+
+@given(
+    st.floats(-10.0, 10.0, allow_nan=False),
+    st.floats(1e-4, 0.05),
+    st.integers(0, 30),
+)
+def test_implicit_step_never_crosses_the_barrier(z, dt, adaptive_steps):
+    """Issue 17: sigma+ of the implicit step solves sigma+ = z - dt K(sigma+) Sgn(sigma+)
+    and, once in the barrier phase, |sigma+| < omega for every z."""
+    gain = BarrierAdaptiveGain(RATE, OMEGA, P, K0)
+    for _ in range(adaptive_steps):
+        gain.implicit_update(0.5, dt)
+    k_before = gain.gain
+    sig = gain.implicit_update(z, dt)
+    if gain.phase == BARRIER:
+        assert abs(sig) < OMEGA
+        if sig == 0.0:
+            assert abs(z) <= dt * max(k_before, gain.gain) + 1e-12
+        else:
+            assert sig + dt * gain.gain * math.copysign(1.0, sig) == pytest.approx(z, abs=1e-9)
+    else:
+        assert sig == 0.0 or abs(sig) < abs(z)
+
+
+def test_implicit_step_enters_the_barrier_phase_when_zero_is_reachable():
+    gain = BarrierAdaptiveGain(RATE, OMEGA, P, K0)
+    assert gain.implicit_update(0.5, DT) > 0.0 and gain.phase == ADAPTIVE
+    assert gain.implicit_update(0.5 * DT * K0, DT) == 0.0
+    assert gain.phase == BARRIER and gain.gain == P

@@ -29,6 +29,8 @@ TABLE1 = {"alpha": [40.0, 30.0, 15.0], "beta_n": 0.5}
 
 def params(**changes) -> ControllerParams:
     table = dict(TABLE1)
+    # These pin the paper's sampling (forward Euler, tanh): issue 17 made another the default.
+    table["discretisation"] = "paper"
     table.update(changes)
     return ControllerParams.from_mapping(N, table)
 

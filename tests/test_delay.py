@@ -20,7 +20,8 @@ from bus.faults import cli_faults
 from tools.sweep import simulate
 
 SCENARIO = "paper_case1"
-NO_COMPENSATION = ("controller.compensation=none",)
+PAPER = "controller.discretisation=paper"  # the numbers below were measured on it
+NO_COMPENSATION = (PAPER, "controller.compensation=none")
 
 # Partition of agent 3 (a ring member that does not hear the leader) from both its
 # neighbours: converged by ~8 s, cut off for 10 s, then 10 s to reconverge (the swarm
@@ -29,20 +30,21 @@ PARTITION = (8.0, 18.0)
 PARTITION_DURATION = 28.0
 PARTITION_WINDOW = (25.0, 28.0)
 PARTITION_OVERRIDES = (
+    PAPER,
     f"sim.duration={PARTITION_DURATION}",
     f"sim.rms_window=[{PARTITION_WINDOW[0]}, {PARTITION_WINDOW[1]}]",
 )
 PARTITION_FAULTS = [{"agents": [3], "loss": 1.0, "window": list(PARTITION)}]
 
 # Short runs for determinism: 2 s, all faults random.
-SHORT = ("sim.duration=2.0", "sim.rms_window=[1.0, 2.0]")
+SHORT = (PAPER, "sim.duration=2.0", "sim.rms_window=[1.0, 2.0]")
 SHORT_FAULTS = cli_faults("5ms", "2ms", "10%")
 
 RUNS: dict[str, tuple[tuple[str, ...], list[dict[str, Any]], int]] = {
-    "5ms": ((), cli_faults("5ms", None, "10%"), 1),
+    "5ms": ((PAPER,), cli_faults("5ms", None, "10%"), 1),
     "5ms_none": (NO_COMPENSATION, cli_faults("5ms", None, "10%"), 1),
-    "10ms": ((), cli_faults("10ms", None, "10%"), 1),
-    "20ms_jitter": ((), cli_faults("20ms", "5ms", "20%"), 1),
+    "10ms": ((PAPER,), cli_faults("10ms", None, "10%"), 1),
+    "20ms_jitter": ((PAPER,), cli_faults("20ms", "5ms", "20%"), 1),
     "partition": (PARTITION_OVERRIDES, PARTITION_FAULTS, 1),
     "short_seed1_a": (SHORT, SHORT_FAULTS, 1),
     "short_seed1_b": (SHORT, SHORT_FAULTS, 1),
@@ -178,7 +180,8 @@ def _late_measurement_run(late_share: float, seed: int) -> tuple[float, float]:
     from sitl.simulator import InProcessSimulator
 
     rng = random.Random(seed)
-    sim = InProcessSimulator(load(SCENARIO, ["sim.duration=12.0", "sim.rms_window=[10.0, 12.0]"]))
+    overrides = [PAPER, "sim.duration=12.0", "sim.rms_window=[10.0, 12.0]"]
+    sim = InProcessSimulator(load(SCENARIO, overrides))
     sc, ids, plant = sim.sc, sim.ids, sim.plant
     nodes = [sim.nodes[i] for i in ids]
     listeners = [[sim.nodes[j] for j in sim.listeners[i]] for i in ids]

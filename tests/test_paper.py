@@ -14,11 +14,13 @@ import pytest
 from sitl.scenario import load
 from sitl.simulator import InProcessSimulator
 
+PAPER = "controller.discretisation=paper"  # the law sampled as printed (forward Euler, tanh)
 RUNS = {
-    "case1": ("paper_case1", ()),
+    "case1": ("paper_case1", (PAPER,)),
     "case1_linear": ("paper_case1", ("controller.law=linear",)),
-    "case2_eps0.001": ("paper_case2", ("observer.eps=0.001",)),
-    "case2_eps0.005": ("paper_case2", ("observer.eps=0.005",)),
+    "case2_eps0.001": ("paper_case2", (PAPER, "observer.eps=0.001")),
+    "case2_eps0.005": ("paper_case2", (PAPER, "observer.eps=0.005")),
+    "case1_implicit": ("paper_case1", ()),  # the default: the sampled-data form (issue 17)
 }
 
 
@@ -57,3 +59,11 @@ def test_case2_error_bound_shrinks_with_eps(runs):
     coarse, fine = runs["case2_eps0.005"], runs["case2_eps0.001"]
     assert not coarse["diverged"]
     assert max(coarse["rms_tracking"]) > max(fine["rms_tracking"])
+
+
+def test_case1_sampled_data_form_reaches_the_papers_table_2_at_1_ms(runs):
+    """Issue 17: <= 1.4e-6 (Table 2) at the paper's own 1 ms step and gains; "paper" does not."""
+    implicit, paper = runs["case1_implicit"], runs["case1"]
+    assert not implicit["diverged"]
+    assert max(implicit["rms_tracking"]) <= 1.4e-6, implicit["rms_tracking"]
+    assert max(paper["rms_tracking"]) > 1.4e-6, paper["rms_tracking"]
