@@ -28,6 +28,9 @@ from tests.helpers import free_endpoint, sets, short, swarm_run, wait_done
 
 PINS = Path(__file__).parent / "data" / "pinned_numbers.json"
 PER_AGENT = ("rms_tracking", "rms_consensus", "max_abs_u")
+# The pins were taken on the law as the paper prints it; the sampled-data form (issue 17,
+# the default since) changes the numbers by design and is checked in test_paper.py.
+PAPER = "controller.discretisation=paper"
 
 INPROC: dict[str, tuple[str, tuple[str, ...], tuple[Any, ...] | None]] = {
     "paper_case1": ("paper_case1", (), None),
@@ -68,7 +71,7 @@ def pinned_view(metrics: dict[str, Any], trace: Trace, inproc: bool) -> dict[str
 
 def inproc_case(name: str) -> dict[str, Any]:
     scenario, overrides, faults = INPROC[name]
-    sc = load(scenario, list(overrides))
+    sc = load(scenario, [PAPER, *overrides])
     plan = None
     if faults is not None:
         flags, seed = faults
@@ -80,7 +83,7 @@ def inproc_case(name: str) -> dict[str, Any]:
 def lockstep_case(name: str, out: Path) -> dict[str, Any]:
     scenario, overrides = LOCKSTEP[name]
     proc = swarm_run(
-        out, "--listen", free_endpoint(), "--no-record", *sets(overrides), "--quiet",
+        out, "--listen", free_endpoint(), "--no-record", *sets((PAPER, *overrides)), "--quiet",
         scenario=scenario,
     )  # fmt: skip
     _, err = wait_done(proc)
