@@ -85,12 +85,21 @@ class ArduPilotSitl:
             argv += ["--defaults", str(self.defaults)]
         return argv
 
-    def start(self, folder: Path, homes: Sequence[Sequence[float]]) -> list[ArduPilotVehicle]:
+    def start(
+        self,
+        folder: Path,
+        homes: Sequence[Sequence[float]],
+        rt_priority: int | None = None,
+    ) -> list[ArduPilotVehicle]:
         """Start one vehicle per home, each in its own folder under ``folder``.
 
         Refuses a taken port (a client there would reach another vehicle). The
         processes get their own session, so a signal to the caller's group leaves them
-        to ``stop``.
+        to ``stop``. ``rt_priority``: run them SCHED_FIFO at this priority (best effort;
+        where that is not allowed they run normally). At 1x speed ArduPilot's SITL is
+        paced by the wall clock: starved on a loaded machine its physics falls behind
+        real time and its telemetry comes in bursts, so it goes above the agents, like
+        the built-in SITLs of ``swarm run``.
         """
         started: list[ArduPilotVehicle] = []
         try:
@@ -113,12 +122,23 @@ class ArduPilotSitl:
                         stderr=subprocess.STDOUT,
                         env=env,
                         start_new_session=True,
+                        preexec_fn=None if rt_priority is None else _fifo(rt_priority),
                     )
                 started.append(ArduPilotVehicle(i, f"tcp:127.0.0.1:{port}", proc, where))
         except BaseException:
             stop(started)
             raise
         return started
+
+
+def _fifo(priority: int):  # noqa: ANN202 - a preexec_fn
+    def set_fifo() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except (OSError, AttributeError):
+            pass  # not allowed here: normal scheduling
+
+    return set_fifo
 
 
 def port_in_use(port: int, host: str = "127.0.0.1") -> bool:

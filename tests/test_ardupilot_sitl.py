@@ -39,7 +39,7 @@ def vehicles(tmp_path_factory) -> Iterator[list[ArduPilotVehicle]]:
     sc = load("quad_formation")
     plan = vehicle_plan(sc)
     homes = [plan.vehicles[i].home for i in sc.agent_ids]
-    started = SITL.start(tmp_path_factory.mktemp("arducopter"), homes)
+    started = SITL.start(tmp_path_factory.mktemp("arducopter"), homes, rt_priority=11)
     yield started
     stop(started)
 

@@ -5,7 +5,7 @@ otherwise the section reports ``ardupilot_skipped`` with the reason. It starts f
 real vehicles at the scenario's homes together with ``swarm run quad_formation
 --vehicles ... --arm --takeoff 5`` (a cold start, as a user would), and reports:
 
-* ``ardupilot_ready_s``: from launch until the swarm clock started (every vehicle
+* ``ardupilot_ready_s``: from launch until the formation flight started (every vehicle
   connected, EKF position, armed, airborne: the start-up a field team waits for);
 * ``ardupilot_rms_formation`` / ``ardupilot_rms_direct``: per agent RMS formation error
   (m) of the consensus flight and of the direct baseline, from the vehicles' reported
@@ -40,19 +40,19 @@ def bench_ardupilot(tmp: Path, timeout_s: float = 900.0) -> dict[str, Any]:
     plan = vehicle_plan(sc)
     out = tmp / "ardupilot"
     started = time.monotonic()
-    vehicles = sitl.start(tmp / "arducopter", [plan.vehicles[i].home for i in sc.agent_ids])
+    vehicles = sitl.start(
+        tmp / "arducopter", [plan.vehicles[i].home for i in sc.agent_ids], rt_priority=11
+    )
+    wall0 = time.time()
     try:
         argv = [sys.executable, "-m", "tools.cli", "run", "quad_formation", "--mode", "realtime"]
         argv += ["--vehicles", ",".join(v.conn for v in vehicles), "--arm", "--takeoff", "5"]
         argv += ["--out", str(out), "--quiet", "--no-record"]
         proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-        ready_s = None
         watched = [psutil.Process(v.proc.pid) for v in vehicles] + [psutil.Process(proc.pid)]
         cpu = 0.0
         deadline = started + timeout_s
         while proc.poll() is None and time.monotonic() < deadline:
-            if ready_s is None and (out / "processes.json").exists():
-                ready_s = time.monotonic() - started
             time.sleep(0.5)
         if proc.poll() is None:
             proc.kill()
@@ -70,6 +70,16 @@ def bench_ardupilot(tmp: Path, timeout_s: float = 900.0) -> dict[str, Any]:
         m = json.loads((out / "metrics.json").read_text())
     except (OSError, ValueError):
         return {"ardupilot_error": err.decode(errors="replace")[-2000:]}
+    # Start-up: from launch to the first agent flying the formation (every vehicle up).
+    formation_walls = []
+    for i in sc.agent_ids:
+        try:
+            report = json.loads((out / f"agent-{i}.json").read_text())
+        except (OSError, ValueError):
+            continue
+        events = (report.get("vehicle") or {}).get("events") or []
+        formation_walls += [e["wall"] for e in events if e.get("event") == "formation"]
+    ready_s = min(formation_walls) - wall0 if formation_walls else None
     rms, direct = m["rms_tracking"], m["rms_direct"]
     ratios = [r / d for r, d in zip(rms, direct, strict=True) if r is not None and d]
     return {

@@ -456,6 +456,7 @@ class VehicleAgentProcess(AgentProcess):
         self._mode = NO_DATA
         self._warmed = False
         self.fault: str | None = None  # why the formation was abandoned, if it was
+        self._stages: set[str] = set()
         self.max_error = 0.0
         self._ref9 = [0.0] * 9
         self._error_high_since: float | None = None
@@ -519,9 +520,12 @@ class VehicleAgentProcess(AgentProcess):
         self._stage(f"failed: {reason}")
         return code
 
-    def _stage(self, stage: str, detail: str | None = None) -> None:
-        """A readiness stage reached: logged, and written where ``swarm run`` shows it."""
-        self._event("vehicle", stage=stage, **({"detail": detail} if detail else {}))
+    def _stage(self, stage: str) -> None:
+        """A readiness stage reached: logged once, and written where ``swarm run`` shows it."""
+        if stage in self._stages:
+            return
+        self._stages.add(stage)
+        self._event("vehicle", stage=stage)
         if self.opts.out is None:
             return
         from .common import out_dir
@@ -558,7 +562,6 @@ class VehicleAgentProcess(AgentProcess):
         deadline = time.monotonic() + timeout
         try:
             self.autopilot = link.wait_connected(timeout)
-            self._stage("heartbeat", self.autopilot)
             ground = link.wait_ready(
                 max(1.0, deadline - time.monotonic()),
                 on_progress=lambda stage, _s: self._stage(stage),
