@@ -445,3 +445,51 @@ def test_close_stops_the_threads_and_is_idempotent(make) -> None:
     link.close()
     link.close()
     assert not any(t.is_alive() for t in threads)
+
+
+# --- readiness: a cold start, as a real autopilot gives it ------------------------------------
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_a_vehicle_that_is_not_ready_names_what_is_missing(make, autopilot: str) -> None:
+    sim, link = make(autopilot, ready_after_s=60.0)
+    with pytest.raises(VehicleLinkError) as info:
+        link.wait_ready(2.0)
+    text = str(info.value)
+    assert text.startswith("vehicle not ready within 2 s: no ")
+    # Every stage and where it stands, with the GPS fix type the autopilot reports.
+    assert "heartbeat ok" in text and "GPS 3-D fix waiting" in text
+    assert "EKF position waiting" in text and "(GPS fix type 1)" in text
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_readiness_is_reported_stage_by_stage(make, autopilot: str) -> None:
+    sim, link = make(autopilot, ready_after_s=1.5)
+    seen: list[str] = []
+    link.wait_ready(20.0, on_progress=lambda stage, _s: seen.append(stage))
+    assert seen[0] == "heartbeat" and "EKF position" in seen
+    assert seen.index("heartbeat") < seen.index("EKF position")
+    assert eventually(lambda: dict(link.readiness())["ready to arm"] is True)
+    link.wait_armable(5.0)  # the SYS_STATUS pre-arm bit is set
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_arming_too_early_is_retried_until_the_autopilot_accepts(make, autopilot: str) -> None:
+    # The arm comes while the vehicle still refuses (PX4: TEMPORARILY_REJECTED, ArduPilot:
+    # FAILED, as the real ones answer before their estimate settles); with retry_s the
+    # link keeps asking once a second and arms when the autopilot is ready.
+    sim, link = make(autopilot, ready_after_s=2.5)
+    link.wait_connected(5.0)
+    link.arm(retry_s=15.0)
+    assert link.counters["arm_retries"] >= 1
+    assert eventually(lambda: sim.truth().armed)
+
+
+def test_an_arm_refused_for_good_is_not_retried(make) -> None:
+    sim, link = make("px4", ready_after_s=60.0)
+    link.wait_connected(5.0)
+    t0 = time.monotonic()
+    with pytest.raises(CommandRejected, match="ARM rejected"):
+        link.arm(retry_s=2.0)
+    assert time.monotonic() - t0 < 8.0  # gave up at its deadline
+    assert link.counters["arm_retries"] >= 1
