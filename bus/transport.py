@@ -127,9 +127,13 @@ class Publisher:
 
 
 class Subscription:
-    """A declared subscriber; counts samples delivered and callback exceptions."""
+    """A declared subscriber; counts samples delivered and callback exceptions.
 
-    __slots__ = ("key", "received", "errors", "last_error", "_subscriber")
+    Zenoh may run the callback on several of its threads at once (one per link), so
+    the counters are bumped under a lock; read them from any thread.
+    """
+
+    __slots__ = ("key", "received", "errors", "last_error", "_subscriber", "_lock")
 
     def __init__(self, key: str) -> None:
         self.key = key
@@ -137,12 +141,19 @@ class Subscription:
         self.errors = 0
         self.last_error = ""
         self._subscriber: Any = None
+        self._lock = threading.Lock()
+
+    def _count(self) -> None:
+        with self._lock:
+            self.received += 1
 
     def _failed(self, exc: BaseException) -> None:
-        self.errors += 1
-        self.last_error = repr(exc)
-        if self.errors == 1 or self.errors % 1000 == 0:
-            log.warning("subscriber %s: callback raised (%d): %r", self.key, self.errors, exc)
+        with self._lock:
+            self.errors += 1
+            self.last_error = repr(exc)
+            errors = self.errors
+        if errors == 1 or errors % 1000 == 0:
+            log.warning("subscriber %s: callback raised (%d): %r", self.key, errors, exc)
 
     def undeclare(self) -> None:
         try:
@@ -178,7 +189,8 @@ class LivelinessWatcher:
         try:
             parsed = keys.parse_liveliness(str(sample.key_expr), self.ns)
             if parsed is None:
-                self.ignored += 1
+                with self._changed:
+                    self.ignored += 1
                 return
             alive = sample.kind == zenoh.SampleKind.PUT
             with self._changed:
@@ -190,7 +202,8 @@ class LivelinessWatcher:
             if self._on_change is not None:
                 self._on_change(parsed[0], parsed[1], alive)
         except Exception as exc:  # never into Zenoh's thread
-            self.errors += 1
+            with self._changed:
+                self.errors += 1
             log.warning("liveliness watcher: %r", exc)
 
     def alive(self) -> set[tuple[str, int]]:
@@ -322,7 +335,7 @@ class Bus:
             try:
                 if sample.kind != put:
                     return
-                subscription.received += 1
+                subscription._count()
                 callback(str(sample.key_expr), sample.payload.to_bytes())
             except Exception as exc:  # never into Zenoh's thread
                 subscription._failed(exc)
@@ -353,7 +366,7 @@ class Bus:
             try:
                 if sample.kind != put:
                     return
-                subscription.received += 1
+                subscription._count()
                 on_payload(sample.payload.to_bytes())
             except Exception as exc:  # never into Zenoh's thread
                 subscription._failed(exc)

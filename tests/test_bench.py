@@ -83,6 +83,25 @@ def check_keys(out: dict) -> None:
     assert all(v in (True, False, None) for v in out["targets"].values())
     runs = out["search_detail"]["runs"]
     assert runs and all(r["agents"] >= 2 for r in runs)
+    # Issue 14: CPU of the whole swarm, per layout, and lockstep's cost per agent-step.
+    assert out["max_agents_realtime_1khz_per_process"] == out["max_agents_realtime_1khz"]
+    for key in (
+        "realtime_cpu_cores",
+        "realtime_cpu_cores_per_process",
+        "realtime_overrun_fraction",
+        "realtime_worst_rms_tracking",
+        "realtime_busy_loop_cpu_cores_per_process",
+        "realtime_busy_loop_overrun_fraction",
+        "realtime_busy_loop_worst_rms_tracking",
+        *(f"lockstep_cost_ratio_{n}" for n in bench.COST_RATIO_AGENTS),
+    ):
+        v = out[key]  # None: the run was too short for a CPU window (--smoke)
+        assert v is None or (isinstance(v, int | float) and math.isfinite(v) and v >= 0), key
+    assert isinstance(out["lockstep_cost_ratio_8"], float) and out["lockstep_cost_ratio_8"] > 0
+    assert out["realtime_detail"]["busy_loop"]["busy_loop"] is True
+    rows = out["scaling_cpu_us_per_agent_step"]
+    assert rows and all(r["agents"] >= 2 for r in rows)
+    assert any(r.get("lockstep_us") and r.get("inproc_us") for r in rows)
 
 
 def test_smoke_run_yields_every_key_with_sane_types():

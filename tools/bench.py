@@ -65,12 +65,18 @@ class Sizes:
     search_seconds: float
     search_max_agents: int
     bare_seconds: float
+    realtime_seconds: float = 10.0  # paper case 1 in real time, with and without a busy loop
+    # lockstep_cost_ratio_N: (N, simulated seconds) of the ring-plus-chords swarms.
+    cost_ratio_runs: tuple[tuple[int, float], ...] = ((8, 3.0), (32, 1.0), (64, 0.5))
 
 
 FULL = Sizes(1000, 10_000, 5000, 500, 10.0, 15.0, 15.0, 3.0, 10.0, 64, 10.0)
-QUICK = Sizes(1000, 10_000, 2000, 300, 2.0, 3.0, 3.0, 1.0, 2.0, 8, 3.0)
+QUICK = Sizes(
+    1000, 10_000, 2000, 300, 2.0, 3.0, 3.0, 1.0, 2.0, 8, 3.0, 4.0, ((8, 1.0), (32, 0.4), (64, 0.3))
+)
 # Seconds-long, for tests of the plumbing; the numbers mean nothing.
-SMOKE = Sizes(100, 300, 200, 50, 0.3, 0.2, 0.3, 0.1, 0.5, 2, 0.5)
+SMOKE = Sizes(100, 300, 200, 50, 0.3, 0.2, 0.3, 0.1, 0.5, 2, 0.5, 0.5, ((8, 0.3),))
+COST_RATIO_AGENTS = (8, 32, 64)  # every lockstep_cost_ratio_N key (None if not measured)
 
 TARGETS = {
     "firmware_step_us_p50": ("<=", 30.0),
@@ -86,6 +92,10 @@ TARGETS = {
     "lockstep_realtime_factor": (">=", 2.0),
     "inproc_realtime_factor": (">=", 5.0),
     "max_agents_realtime_1khz": (">=", 8),
+    # Issue 14 (its targets are for the final design with agent hosts).
+    "realtime_cpu_cores_per_process": ("<=", 1.4),
+    "max_agents_realtime_1khz_per_process": (">=", 6),
+    "lockstep_cost_ratio_32": ("<=", 4.0),
 }
 
 
@@ -573,10 +583,15 @@ def swarm_run(
     listen: str | None = None,
     timeout: float = 600.0,
     on_started: Callable[[subprocess.Popen], None] | None = None,
+    record: bool = False,
+    extra_args: Sequence[str] = (),
 ) -> tuple[int, dict[str, Any] | None, float, str]:
     """``swarm run SCENARIO --out OUT --mode MODE``: (exit code, metrics, wall s, stderr tail)."""
     argv = [sys.executable, "-m", "tools.cli", "run", str(scenario), "--out", str(out)]
-    argv += ["--mode", mode, "--no-record", "--quiet", "--rt-priority", str(rt_priority)]
+    argv += ["--mode", mode, "--quiet", "--rt-priority", str(rt_priority)]
+    if not record:
+        argv.append("--no-record")
+    argv += list(extra_args)
     for expr in overrides:
         argv += ["--set", expr]
     if listen:
@@ -761,9 +776,9 @@ class _CpuSampler:
             parsed = keys.parse(key, keys.DEFAULT_NS)
             if parsed is None:
                 return
-            msg = decoder.decode_health(payload, parsed[1])
-            if msg is not None and msg.role == "agent":
-                with lock:
+            with lock:  # Zenoh may call this on two threads at once: the decoder too
+                msg = decoder.decode_health(payload, parsed[1])
+                if msg is not None and msg.role == "agent":
                     steps_seen[parsed[1]] = int(msg.counters.get("step", -1))
 
         # Wait for the launcher's endpoint, then watch the agents' health on it.
@@ -780,19 +795,19 @@ class _CpuSampler:
             now = time.monotonic()
             cpu: dict[str, float] = {}
             threads: dict[str, dict[str, float]] = {}
-            for name, pid in self._pids().items():
+            for name, pid in {**self._pids(), "launcher": proc.pid}.items():
                 try:
                     ct = psutil.Process(pid).cpu_times()
                 except psutil.Error:
                     return None  # a part already ended: the window is over
                 cpu[name] = ct.user + ct.system
-                if name in ("plant", "leader", "agent 1"):
-                    threads[name] = thread_cpu_s(pid)
+                threads[name] = thread_cpu_s(pid)
             return now, cpu, threads
 
         # The first sample at 15 % of the steps; the last at 85 %, or the latest taken
         # while every part still ran (short runs end between two health messages).
         first = last = None
+        low_first = low_last = 0
         try:
             with Bus(make_config(connect=[self.listen]), ns=keys.DEFAULT_NS) as bus:
                 bus.subscribe(keys.all_agent_health(keys.DEFAULT_NS), on_health)
@@ -801,11 +816,12 @@ class _CpuSampler:
                         low = min(steps_seen.values()) if len(steps_seen) == self.n_agents else -1
                     if first is None and low >= marks[0]:
                         first = take()
+                        low_first = low
                     elif first is not None:
                         sample = take()
                         if sample is None:
                             break
-                        last = sample
+                        last, low_last = sample, low
                         if low >= marks[1]:
                             break
                     time.sleep(0.05)
@@ -827,12 +843,22 @@ class _CpuSampler:
                 if proc in t0
             }
             agents = [v for k, v in rates.items() if k.startswith("agent")]
+            steps = low_last - low_first  # steps every agent made within the window
             self.result = {
                 "window_s": span,
+                "window_steps": steps,
+                # CPU seconds of every process per swarm step, and per agent-step.
+                "cpu_ms_per_step": sum(rates.values()) * span / steps * 1e3 if steps > 0 else None,
+                "cpu_ms_per_step_by_process": {
+                    k: v * span / steps * 1e3 for k, v in rates.items() if steps > 0
+                },
                 "cpu_per_agent": sum(agents) / len(agents) if agents else None,
                 "cpu_per_agent_max": max(agents) if agents else None,
                 "cpu_plant": rates.get("plant"),
                 "cpu_leader": rates.get("leader"),
+                "cpu_recorder": rates.get("recorder"),
+                "cpu_total": sum(rates.values()),
+                "cpu_by_process": rates,
                 "cpu_by_thread": per_thread,
             }
 
@@ -993,6 +1019,164 @@ def bench_bare_zenoh(sizes: Sizes) -> dict[str, Any]:
     }
 
 
+# -- CPU of the whole swarm: paper case 1 in real time, lockstep cost per agent-step -----------
+
+
+def _busy_loop(seconds: float) -> subprocess.Popen:
+    """A busy-loop process at normal priority on the last core (``bench_workers busy-loop``)."""
+    cpu = (os.cpu_count() or 1) - 1
+    proc = subprocess.Popen(
+        _worker("busy-loop", "--seconds", f"{seconds:g}", "--cpu", str(cpu)),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        cwd=REPO,
+        env=_child_env(),
+    )
+    assert proc.stdout is not None
+    proc.stdout.readline()  # {"ready": true}
+    return proc
+
+
+def realtime_cpu_run(
+    sizes: Sizes, tmp: Path, rt_priority: int, busy: bool = False
+) -> dict[str, Any]:
+    """``swarm run paper_case1 --mode realtime`` as a user runs it (recorder on), one process
+    per agent: CPU of every process (cores, middle of the run), overruns, worst RMS."""
+    name = "realtime-busy" if busy else "realtime"
+    out = tmp / name
+    overrides = _window(sizes.realtime_seconds)
+    sc = load("paper_case1", overrides)
+    listen = f"tcp/127.0.0.1:{free_port()}"
+    sampler = _CpuSampler(out, listen, len(sc.agent_ids), sc.steps, sc)
+    load_start = os.getloadavg()[0]
+    spinner = _busy_loop(sizes.realtime_seconds + 120) if busy else None
+    try:
+        code, metrics, wall, err = swarm_run(
+            "paper_case1",
+            out,
+            "realtime",
+            overrides,
+            rt_priority=rt_priority,
+            listen=listen,
+            on_started=sampler.start,
+            record=True,
+        )
+    finally:
+        if spinner is not None:
+            spinner.terminate()
+            spinner.wait(timeout=10)
+    cpu = sampler.join()
+    row: dict[str, Any] = {"exit_code": code, "wall_s": wall, "loadavg_start": load_start}
+    if metrics is None:
+        row["reason"] = err.strip()[-300:]
+        return row
+    per_agent = metrics.get("per_agent", {})
+    fractions = [
+        metrics["overruns"][k] / max(1, per_agent.get(str(a), {}).get("loop_steps") or sc.steps)
+        for k, a in enumerate(metrics["agents"])
+    ]
+    rms = [v for v in metrics.get("rms_tracking") or [] if v is not None]
+    row.update(
+        layout="per_process",
+        cpu_cores=cpu.get("cpu_total"),
+        overrun_fraction=max(fractions) if fractions else None,
+        worst_rms_tracking=max(rms) if rms else None,
+        diverged=metrics.get("diverged"),
+        busy_loop=busy,
+        **{k: v for k, v in cpu.items() if k != "cpu_total"},
+    )
+    return row
+
+
+def bench_realtime(sizes: Sizes, tmp: Path, rt_priority: int) -> dict[str, Any]:
+    quiet = realtime_cpu_run(sizes, tmp, rt_priority)
+    busy = realtime_cpu_run(sizes, tmp, rt_priority, busy=True)
+    return {
+        # Today's only layout is one process per agent; an agent-host layout adds its own key.
+        "realtime_cpu_cores": quiet.get("cpu_cores"),
+        "realtime_cpu_cores_per_process": quiet.get("cpu_cores"),
+        "realtime_overrun_fraction": quiet.get("overrun_fraction"),
+        "realtime_worst_rms_tracking": quiet.get("worst_rms_tracking"),
+        "realtime_busy_loop_cpu_cores_per_process": busy.get("cpu_cores"),
+        "realtime_busy_loop_overrun_fraction": busy.get("overrun_fraction"),
+        "realtime_busy_loop_worst_rms_tracking": busy.get("worst_rms_tracking"),
+        "realtime_detail": {"quiet": quiet, "busy_loop": busy},
+    }
+
+
+def inproc_cpu_per_agent_step_us(sc: Scenario) -> float:
+    """CPU microseconds per agent-step of the in-process simulator (the whole run)."""
+    c0 = time.process_time()
+    InProcessSimulator(sc).run()
+    return (time.process_time() - c0) / (sc.steps * len(sc.agent_ids)) * 1e6
+
+
+def bench_cost_ratio(sizes: Sizes, tmp: Path) -> dict[str, Any]:
+    """``lockstep_cost_ratio_N``: CPU per agent-step of every process of a lockstep swarm
+    (ring plus chords, N agents, recorder off) over the in-process simulator's."""
+    results: dict[str, Any] = {f"lockstep_cost_ratio_{n}": None for n in COST_RATIO_AGENTS}
+    rows = []
+    for n_agents, seconds in sizes.cost_ratio_runs:
+        folder = tmp / f"cost-{n_agents}"
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / "scenario.toml"
+        path.write_text(ring_chords_scenario(n_agents, seconds))
+        sc = load(path)
+        inproc_us = inproc_cpu_per_agent_step_us(sc)
+        listen = f"tcp/127.0.0.1:{free_port()}"
+        sampler = _CpuSampler(folder / "run", listen, n_agents, sc.steps, sc)
+        code, metrics, wall, err = swarm_run(
+            path,
+            folder / "run",
+            "lockstep",
+            listen=listen,
+            timeout=300 + 10 * n_agents + 200 * seconds * n_agents,
+            on_started=sampler.start,
+            extra_args=["--startup-timeout", str(60 + 5 * n_agents)],
+        )
+        cpu = sampler.join()
+        per_step = cpu.get("cpu_ms_per_step")
+        lockstep_us = per_step * 1e3 / n_agents if per_step and code == 0 else None
+        row = {
+            "agents": n_agents,
+            "sim_s": seconds,
+            "exit_code": code,
+            "wall_s": wall,
+            "inproc_us_per_agent_step": inproc_us,
+            "lockstep_us_per_agent_step": lockstep_us,
+            "lockstep_realtime_factor": (metrics or {}).get("realtime_factor"),
+            "cpu_ms_per_step_by_process": cpu.get("cpu_ms_per_step_by_process"),
+            "window_steps": cpu.get("window_steps"),
+        }
+        if code != 0:
+            row["reason"] = err.strip()[-300:]
+        rows.append(row)
+        if lockstep_us is not None and inproc_us > 0:
+            results[f"lockstep_cost_ratio_{n_agents}"] = lockstep_us / inproc_us
+    results["cost_ratio_detail"] = rows
+    return results
+
+
+def scaling_table(results: dict[str, Any]) -> list[dict[str, Any]]:
+    """N against CPU microseconds per agent-step: in-process, lockstep, real time (the swarm
+    search's runs: every process of the swarm over the steps the agents made)."""
+    rows: dict[int, dict[str, Any]] = {}
+    for r in results.get("cost_ratio_detail", []):
+        rows[r["agents"]] = {
+            "agents": r["agents"],
+            "inproc_us": r["inproc_us_per_agent_step"],
+            "lockstep_us": r["lockstep_us_per_agent_step"],
+        }
+    for r in results.get("search_detail", {}).get("runs", []):
+        per_step = r.get("cpu_ms_per_step")
+        if per_step:
+            row = rows.setdefault(r["agents"], {"agents": r["agents"]})
+            row["realtime_us"] = per_step * 1e3 / r["agents"]
+            row["realtime_ok"] = r.get("ok")
+    return [rows[n] for n in sorted(rows)]
+
+
 # -- codec ------------------------------------------------------------------------------------
 
 
@@ -1021,7 +1205,18 @@ def bench_codec(repeat: int = 5, number: int = 20_000) -> dict[str, Any]:
 
 # -- the run ----------------------------------------------------------------------------------
 
-SECTION_NAMES = ("firmware", "codec", "bus", "loop", "inproc", "lockstep", "swarm", "bare")
+SECTION_NAMES = (
+    "firmware",
+    "codec",
+    "bus",
+    "loop",
+    "inproc",
+    "lockstep",
+    "realtime",
+    "scaling",
+    "swarm",
+    "bare",
+)
 
 
 def collect(
@@ -1076,14 +1271,24 @@ def collect(
                 results.update(bench_inproc(sizes))
             elif name == "lockstep":
                 results.update(bench_lockstep(sizes, tmp))
+            elif name == "realtime":
+                results.update(bench_realtime(sizes, tmp, rt_priority))
+            elif name == "scaling":
+                results.update(bench_cost_ratio(sizes, tmp))
             elif name == "swarm":
                 results.update(
                     search_max_agents(sizes, tmp, rt_priority, lambda text: say(f"swarm: {text}"))
                 )
+                # One process per agent is the only layout today (agent hosts come next).
+                results["max_agents_realtime_1khz_per_process"] = results[
+                    "max_agents_realtime_1khz"
+                ]
             elif name == "bare":
                 results.update(bench_bare_zenoh(sizes))
             results.setdefault("section_wall_s", {})[name] = time.monotonic() - t_section
             done[0] += 1
+    if "cost_ratio_detail" in results or "search_detail" in results:
+        results["scaling_cpu_us_per_agent_step"] = scaling_table(results)
     results["machine"]["loadavg_end"] = list(os.getloadavg())
     results["wall_s"] = time.monotonic() - started
     results["targets"] = check_targets(results)
@@ -1133,8 +1338,18 @@ HEADLINE = (
     "lockstep_realtime_factor",
     "inproc_realtime_factor",
     "max_agents_realtime_1khz",
+    "max_agents_realtime_1khz_per_process",
     "cpu_per_agent",
     "zenoh_bare_process_cpu",
+    "realtime_cpu_cores_per_process",
+    "realtime_overrun_fraction",
+    "realtime_worst_rms_tracking",
+    "realtime_busy_loop_cpu_cores_per_process",
+    "realtime_busy_loop_overrun_fraction",
+    "realtime_busy_loop_worst_rms_tracking",
+    "lockstep_cost_ratio_8",
+    "lockstep_cost_ratio_32",
+    "lockstep_cost_ratio_64",
 )
 
 

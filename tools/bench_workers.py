@@ -13,6 +13,9 @@ Zenoh session, scheduling and GC settings that do not leak into the bench.
   (``AgentNode`` fed recorded payloads) and the sleep-only baseline, same settings.
 * ``bare-ring``: one of three bare Zenoh processes that each put one message per
   ms and receive two (their ring neighbours'): the CPU floor of an agent process.
+* ``busy-loop``: a load generator for "real time on a busy laptop" (issue 14): one
+  process spinning at normal priority (SCHED_OTHER, nice 0), pinned to one core, for
+  ``--seconds`` or until SIGTERM. ``swarm bench`` runs the real-time swarm beside it.
 """
 
 from __future__ import annotations
@@ -407,11 +410,40 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--connect", default="")
     b.add_argument("--seconds", type=float, default=10.0)
     b.add_argument("--payload-bytes", type=int, default=64)
+    busy = sub.add_parser("busy-loop", help="spin on one core at normal priority (a load)")
+    busy.add_argument("--seconds", type=float, default=3600.0)
+    busy.add_argument("--cpu", type=int, default=None, help="pin to this core (default: none)")
     return p
+
+
+def busy_loop(seconds: float, cpu: int | None = None) -> dict[str, Any]:
+    """Spin on one core at normal priority; returns the wall and CPU seconds it used."""
+    import os
+
+    if cpu is not None and hasattr(os, "sched_setaffinity"):
+        try:
+            os.sched_setaffinity(0, {cpu})
+        except OSError:
+            pass
+    t0, c0 = time.monotonic(), time.process_time()
+    deadline = t0 + seconds
+    spins = 0
+    while time.monotonic() < deadline:
+        for _ in range(10_000):  # about a ms of pure Python between clock reads
+            spins += 1
+    wall = time.monotonic() - t0
+    return {"wall_s": wall, "cpu_s": time.process_time() - c0, "spins": spins, "cpu": cpu}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.kind == "busy-loop":
+        import signal
+
+        signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+        _emit({"ready": True})
+        _emit(busy_loop(args.seconds, args.cpu))
+        return 0
     if args.kind == "oneway-recv":
         return oneway_recv(args)
     if args.kind == "oneway-send":

@@ -30,11 +30,12 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
+import zenoh
 
 from bus import keys
 from bus.codec import REASONS, Decoder
 from bus.messages import KIND_CMD, KIND_HEALTH, KIND_MEAS, KIND_REF, KIND_STATE
-from bus.transport import Bus, LivelinessWatcher, Subscription, make_config
+from bus.transport import Bus, LivelinessWatcher, make_config
 from sitl.scenario import Scenario
 from sitl.simulator import Trace
 
@@ -50,8 +51,8 @@ METADATA_NAME = "swarm.recording"
 COUNTERS_NAME = "swarm.recorder.counters"
 
 _STOP = object()
-SWITCH_INTERVAL_S = 2e-4
-YIELD_EVERY = 32  # messages (about 1 ms of work) the writer writes between GIL hand-overs
+POLL_S = 0.002  # the writer drains the ring at least this often when there is nothing to do
+RING_CAPACITY = 1 << 17  # samples: ~10 s of a 4-agent lockstep swarm's traffic
 
 
 # -- JSON Schemas -----------------------------------------------------------------------
@@ -176,12 +177,20 @@ def best_compression() -> Any:
 class Recorder:
     """Records every message under ``ns/**`` on ``bus`` to the MCAP file ``path``.
 
-    Subscriber callbacks only queue ``(key, payload, receive time)``; one writer
-    thread decodes (strict ``Decoder``), converts to JSON and writes chunked,
-    compressed MCAP. ``offer(key, payload)`` is that callback: with ``bus=None``
-    nothing is subscribed and an in-process runtime can feed it directly. Use as
-    a context manager or call ``close()`` (thread-safe, idempotent), which
-    drains the queue and writes the summary.
+    Zenoh puts every sample into one ring channel (filled in Rust: no Python, no GIL on
+    Zenoh's threads); one writer thread drains it, decodes (strict ``Decoder``), converts
+    to JSON and writes chunked, compressed MCAP. ``offer(key, payload)`` queues one
+    payload from any thread: with ``bus=None`` nothing is subscribed and an in-process
+    runtime feeds the recorder that way. Use as a context manager or call ``close()``
+    (thread-safe, idempotent), which drains the ring and the queue and writes the summary.
+
+    Why a ring and not a callback (issue 14): a Python callback takes the GIL on Zenoh's
+    receive thread for every sample, against the writer thread, so the recorder forced
+    short GIL switch intervals and still cost ~1 ms of CPU per lockstep step. The ring's
+    order is the arrival order (one channel for every key); ``log_time`` is the time the
+    writer took the sample from the ring, within ``POLL_S`` plus its backlog of arrival.
+    A ring keeps the newest ``ring_capacity`` samples: a drain that finds it full counts
+    ``overflow`` (older samples may have been overwritten).
     """
 
     def __init__(
@@ -196,6 +205,7 @@ class Recorder:
         record_liveliness: bool = True,
         max_backlog: int = 1_000_000,
         chunk_size: int = 1 << 20,
+        ring_capacity: int = RING_CAPACITY,
         clock_ns: Callable[[], int] = time.time_ns,
     ) -> None:
         from mcap.writer import Writer
@@ -210,7 +220,11 @@ class Recorder:
         self._close_lock = threading.Lock()
         self._closing = False
         self._closed = False
-        # Counters; the callback ones are bumped on Zenoh threads (approximate under races).
+        # offer() and offer_liveliness() may run on any thread: their counters under a lock.
+        self._offer_lock = threading.Lock()
+        self._ring: Any = None  # Zenoh ring channel on ns/** (None without a bus)
+        self.ring_capacity = ring_capacity
+        self._ring_stop = threading.Event()
         self.received = 0
         self.overflow = 0  # dropped because the writer fell max_backlog behind
         self.late = 0  # arrived while closing
@@ -244,54 +258,84 @@ class Recorder:
         self._schema_ids: dict[str, int] = {}
         self._channels: dict[str, tuple[int, str | None, int]] = {}  # key -> (channel, kind, id)
 
-        self._thread = threading.Thread(target=self._write_loop, name="swarm-recorder", daemon=True)
-        self._thread.start()
-        self.subscription: Subscription | None = None
+        self.subscription: Any = None
         self.liveliness: LivelinessWatcher | None = None
         if bus is not None:
-            self.subscription = bus.subscribe(keys.everything(self.ns), self.offer)
+            self.subscription = self._ring = bus.subscribe_ring(
+                keys.everything(self.ns), ring_capacity
+            )
             if record_liveliness:
                 self.liveliness = bus.watch_liveliness(self.offer_liveliness)
+        self._thread = threading.Thread(target=self._write_loop, name="swarm-recorder", daemon=True)
+        self._thread.start()
 
-    # -- Zenoh threads: queue only ------------------------------------------------------
+    # -- any thread: queue only ---------------------------------------------------------
 
     def offer(self, key: str, payload: bytes) -> None:
-        """Queue one received payload (called on Zenoh's threads; never blocks, never raises)."""
-        if self._closing:
-            self.late += 1
-            return
-        if self._queue.qsize() >= self.max_backlog:
-            self.overflow += 1
-            return
-        self.received += 1
+        """Queue one payload (from any thread; never blocks, never raises)."""
+        with self._offer_lock:
+            if self._closing:
+                self.late += 1
+                return
+            if self._queue.qsize() >= self.max_backlog:
+                self.overflow += 1
+                return
+            self.received += 1
         self._queue.put((key, payload, self._clock_ns()))
 
     def offer_liveliness(self, role: str, process_id: int, alive: bool) -> None:
+        """A liveliness change (called on Zenoh's thread): queued for the writer."""
         if not self._closing:
             self._queue.put((None, (role, process_id, alive), self._clock_ns()))
 
     # -- writer thread ----------------------------------------------------------------------
 
+    def _drain_ring(self) -> int:
+        """Write everything in the ring now; returns how many samples it held."""
+        ring = self._ring
+        if ring is None:
+            return 0
+        try_recv, put = ring.try_recv, zenoh.SampleKind.PUT
+        count = 0
+        while True:
+            try:
+                sample = try_recv()
+            except Exception:  # the session closed under us: nothing more will come
+                break
+            if sample is None:
+                break
+            count += 1
+            if sample.kind != put:
+                continue
+            self._write_one(str(sample.key_expr), sample.payload.to_bytes(), self._clock_ns())
+        if count:
+            with self._offer_lock:
+                self.received += count
+                if count >= self.ring_capacity:
+                    self.overflow += 1  # the ring was full: older samples may be lost
+        return count
+
     def _write_loop(self) -> None:
         get = self._queue.get
-        done = 0
         while True:
-            item = get()
-            if item is _STOP:
-                return
-            done += 1
-            if done % YIELD_EVERY == 0:
-                # Hand the GIL to Zenoh's receive threads now rather than after the 5 ms
-                # switch interval: a receive thread stalled that long backs the link up and
-                # the swarm's drop-on-congestion publishers start dropping.
-                time.sleep(0)
+            self._drain_ring()
             try:
-                self._write(*item)
-            except Exception as exc:  # a bad write must not stop the recording
-                self.write_errors += 1
-                self.last_error = repr(exc)
-                if self.write_errors == 1:
-                    log.warning("recorder: write failed: %r", exc)
+                item = get(timeout=POLL_S) if self._ring is not None else get()
+            except queue.Empty:
+                continue
+            if item is _STOP:
+                self._drain_ring()
+                return
+            self._write_one(*item)
+
+    def _write_one(self, key: str | None, payload: Any, log_ns: int) -> None:
+        try:
+            self._write(key, payload, log_ns)
+        except Exception as exc:  # a bad write must not stop the recording
+            self.write_errors += 1
+            self.last_error = repr(exc)
+            if self.write_errors == 1:
+                log.warning("recorder: write failed: %r", exc)
 
     def _schema_id(self, name: str, schema: dict[str, Any]) -> int:
         sid = self._schema_ids.get(name)
@@ -429,12 +473,17 @@ class Recorder:
         with self._close_lock:
             if self._closed:
                 return self.counters()
-            self._closing = True
-            for entity in (self.subscription, self.liveliness):
-                if entity is not None:
-                    entity.undeclare()
+            with self._offer_lock:
+                self._closing = True
+            # The writer drains the ring once more on _STOP, then the subscriptions go.
             self._queue.put(_STOP)
             self._thread.join()
+            for entity in (self.subscription, self.liveliness):
+                if entity is not None:
+                    try:
+                        entity.undeclare()
+                    except Exception:  # already undeclared or the session is gone
+                        pass
             counters = self.counters()
             try:
                 self._writer.add_metadata(
@@ -739,9 +788,6 @@ def session_config(
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
-    # This process only receives and writes: switch threads often so Zenoh's receive
-    # threads never wait long for the GIL behind the writer thread.
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
     sc = load_scenario(args)
     ns = keys.validate_ns(args.ns or sc.bus.get("ns", keys.DEFAULT_NS))
     folder = out_dir(args.out)

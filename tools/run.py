@@ -32,6 +32,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -252,7 +253,10 @@ class Launcher:
             raise ValueError(f"bus: unknown key(s) {unknown}; known: {sorted(BUS_KEYS)}")
         self.ns = keys.validate_ns(args.ns or sc.bus.get("ns", keys.DEFAULT_NS))
         self.parts: list[Part] = []
+        # Written by on_health on Zenoh's threads, read on the main thread: only under
+        # health_lock (the decoder's counters too). Readers take health_snapshot().
         self.health: dict[int, dict[str, Any]] = {}
+        self.health_lock = threading.Lock()
         self.health_decoder = Decoder(sc.n, sc.m)
         self.leader_ref = sc.leader()
         self.stop = StopFlag()
@@ -509,12 +513,19 @@ class Launcher:
     # -- health and progress -------------------------------------------------------------------
 
     def on_health(self, key: str, payload: bytes) -> None:
+        """An agent's health message (called on Zenoh's threads, possibly two at once)."""
         parsed = keys.parse(key, self.ns)
         if parsed is None:
             return
-        msg = self.health_decoder.decode_health(payload, parsed[1])
-        if msg is not None and msg.role == "agent":
-            self.health[parsed[1]] = msg.counters
+        with self.health_lock:
+            msg = self.health_decoder.decode_health(payload, parsed[1])
+            if msg is not None and msg.role == "agent":
+                self.health[parsed[1]] = msg.counters
+
+    def health_snapshot(self) -> dict[int, dict[str, Any]]:
+        """A copy of the latest health counters per agent, safe to iterate on any thread."""
+        with self.health_lock:
+            return dict(self.health)
 
     def startup_text(self) -> str:
         """What the progress line shows while the parts come up ("" shows nothing)."""
@@ -522,27 +533,28 @@ class Launcher:
 
     def progress_text(self) -> tuple[float, str]:
         sc, n, m = self.sc, self.sc.n, self.sc.m
-        if not self.health:
+        health = self.health_snapshot()
+        if not health:
             return 0.0, "waiting for health messages"
-        t = min(h.get("t", 0.0) for h in self.health.values())
+        t = min(h.get("t", 0.0) for h in health.values())
         ref = [0.0] * (m * (n + 1))
         worst = 0.0
-        for h in self.health.values():
+        for h in health.values():
             if "meas_t" not in h:
                 continue
             self.leader_ref.derivatives(float(h["meas_t"]), ref)
             err = math.sqrt(sum((h.get(f"y{a}", 0.0) - ref[a * (n + 1)]) ** 2 for a in range(m)))
             worst = max(worst, err)
-        overruns = sum(int(h.get("overruns", 0)) for h in self.health.values())
+        overruns = sum(int(h.get("overruns", 0)) for h in health.values())
         dropped = sum(
             int(h.get("rejected_messages", 0))
             + int(h.get("fault_dropped", 0))
             + int(h.get("inbox_dropped", 0))
-            for h in self.health.values()
+            for h in health.values()
         )
         return t, (
             f"t={t:6.3f}s  worst |y-y0|={fmt(worst)}  overruns={overruns}  "
-            f"dropped={dropped}  ({len(self.health)}/{len(sc.agent_ids)} agents)"
+            f"dropped={dropped}  ({len(health)}/{len(sc.agent_ids)} agents)"
         )
 
     # -- the run -------------------------------------------------------------------------------
@@ -727,7 +739,8 @@ class Launcher:
             return 1
         plant = read_report(self.out, "plant", 0) or {}
         agents = {i: read_report(self.out, "agent", i) or {} for i in sc.agent_ids}
-        counters = {i: (r.get("counters") or self.health.get(i, {})) for i, r in agents.items()}
+        health = self.health_snapshot()
+        counters = {i: (r.get("counters") or health.get(i, {})) for i, r in agents.items()}
         loops = {i: r.get("loop") or {} for i, r in agents.items()}
         wall = float(plant.get("wall_s") or 0.0)
         extra = {
