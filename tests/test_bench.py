@@ -93,6 +93,7 @@ def check_keys(out: dict) -> None:
         "realtime_busy_loop_cpu_cores_per_process",
         "realtime_busy_loop_overrun_fraction",
         "realtime_busy_loop_worst_rms_tracking",
+        "lockstep_realtime_factor_recorded",
         *(f"lockstep_cost_ratio_{n}" for n in bench.COST_RATIO_AGENTS),
     ):
         v = out[key]  # None: the run was too short for a CPU window (--smoke)

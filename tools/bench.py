@@ -72,7 +72,7 @@ class Sizes:
 
 FULL = Sizes(1000, 10_000, 5000, 500, 10.0, 15.0, 15.0, 3.0, 10.0, 64, 10.0)
 QUICK = Sizes(
-    1000, 10_000, 2000, 300, 2.0, 3.0, 3.0, 1.0, 2.0, 8, 3.0, 4.0, ((8, 1.0), (32, 0.4), (64, 0.3))
+    1000, 10_000, 2000, 300, 2.0, 3.0, 3.0, 1.0, 2.0, 8, 3.0, 6.0, ((8, 1.0), (32, 0.4), (64, 0.3))
 )
 # Seconds-long, for tests of the plumbing; the numbers mean nothing.
 SMOKE = Sizes(100, 300, 200, 50, 0.3, 0.2, 0.3, 0.1, 0.5, 2, 0.5, 0.5, ((8, 0.3),))
@@ -642,8 +642,15 @@ def bench_lockstep(sizes: Sizes, tmp: Path) -> dict[str, Any]:
         f"{p['role']}{'' if p['role'] != 'agent' else ' ' + str(p['id'])}": p.get("cpu_s")
         for p in metrics.get("processes", [])
     }
+    # The issue-14 target is with recording on (as `swarm run` does by default).
+    rec_code, rec_metrics, _rec_wall, _ = swarm_run(
+        "paper_case1", tmp / "lockstep-recorded", "lockstep", overrides, record=True
+    )
     return {
         "lockstep_realtime_factor": metrics.get("realtime_factor"),
+        "lockstep_realtime_factor_recorded": (rec_metrics or {}).get("realtime_factor")
+        if rec_code == 0
+        else None,
         "lockstep_detail": {
             "sim_s": sizes.lockstep_duration,
             "plant_wall_s": metrics.get("wall_s"),
@@ -1077,9 +1084,16 @@ def realtime_cpu_run(
         for k, a in enumerate(metrics["agents"])
     ]
     rms = [v for v in metrics.get("rms_tracking") or [] if v is not None]
+    cores = cpu.get("cpu_total")
+    if cores is None and metrics.get("wall_s"):
+        # No window inside the run (too short, or the sampler started late): whole-process
+        # CPU over the plant's loop time, start-up included, so an upper bound.
+        total = sum(p.get("cpu_s") or 0.0 for p in metrics.get("processes", []))
+        cores = total / float(metrics["wall_s"])
+        row["cpu_source"] = "whole process lifetime / plant wall time (upper bound)"
     row.update(
         layout="per_process",
-        cpu_cores=cpu.get("cpu_total"),
+        cpu_cores=cores,
         overrun_fraction=max(fractions) if fractions else None,
         worst_rms_tracking=max(rms) if rms else None,
         diverged=metrics.get("diverged"),
@@ -1336,6 +1350,7 @@ HEADLINE = (
     "loop_overrun_fraction",
     "bare_loop_jitter_us_p99",
     "lockstep_realtime_factor",
+    "lockstep_realtime_factor_recorded",
     "inproc_realtime_factor",
     "max_agents_realtime_1khz",
     "max_agents_realtime_1khz_per_process",
