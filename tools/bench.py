@@ -65,7 +65,7 @@ class Sizes:
     search_seconds: float
     search_max_agents: int
     bare_seconds: float
-    realtime_seconds: float = 10.0  # paper case 1 in real time, with and without a busy loop
+    realtime_seconds: float = 15.0  # paper case 1 in real time, with and without a busy loop
     # lockstep_cost_ratio_N: (N, simulated seconds) of the ring-plus-chords swarms.
     cost_ratio_runs: tuple[tuple[int, float], ...] = ((8, 3.0), (32, 1.0), (64, 0.5))
 
@@ -1052,7 +1052,9 @@ def realtime_cpu_run(
     per agent: CPU of every process (cores, middle of the run), overruns, worst RMS."""
     name = "realtime-busy" if busy else "realtime"
     out = tmp / name
-    overrides = _window(sizes.realtime_seconds)
+    # 15 s: the scenario as it is (RMS over the paper's window 10-15 s, comparable with the
+    # issue's targets); shorter runs take the second half of the run as the window.
+    overrides = [] if sizes.realtime_seconds >= 15.0 else _window(sizes.realtime_seconds)
     sc = load("paper_case1", overrides)
     listen = f"tcp/127.0.0.1:{free_port()}"
     sampler = _CpuSampler(out, listen, len(sc.agent_ids), sc.steps, sc)
