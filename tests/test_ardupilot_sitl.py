@@ -25,7 +25,14 @@ import pytest
 
 from sitl.ardupilot import ArduPilotSitl, ArduPilotVehicle, stop
 from sitl.scenario import load
-from tools.vehicles import FLYING, LAW_HOLD, MISSION_HOLD, load_record, vehicle_plan
+from tools.vehicles import (
+    FLYING,
+    LAW_HOLD,
+    MISSION_HOLD,
+    STAGE_NAME,
+    load_record,
+    vehicle_plan,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 SITL, WHY = ArduPilotSitl.from_env()
@@ -74,14 +81,22 @@ def pid_of(out: Path, role: str, ident: int) -> int:
 
 
 def wait_flying(proc: subprocess.Popen, out: Path, seconds: float) -> None:
-    """Until every agent has flown the formation for ``seconds`` (from the agents' health)."""
+    """Until every vehicle is airborne (its agent's readiness stage), then ``seconds`` more."""
+    stages = [out / "logs" / STAGE_NAME.format(id=i) for i in load("quad_formation").agent_ids]
+
+    def airborne() -> bool:
+        try:
+            return all(p.read_text().strip() == "airborne" for p in stages)
+        except OSError:
+            return False
+
     deadline = time.monotonic() + RUN_TIMEOUT
     while time.monotonic() < deadline and proc.poll() is None:
-        if (out / "processes.json").exists():
+        if airborne():
             time.sleep(seconds)
             return
         time.sleep(0.5)
-    pytest.fail("the swarm never came up")
+    pytest.fail("the vehicles never all got airborne")
 
 
 def test_the_formation_flies_on_real_arducopter_within_its_limits(tmp_path, vehicles) -> None:

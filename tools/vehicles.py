@@ -735,7 +735,11 @@ class VehicleAgentProcess(AgentProcess):
             link.hold("vehicle state stale")
             self._set_mode(k, t, STALE_HOLD, "vehicle state stale")
             return
-        if self.fault is not None or self._formation_fault(t, s):
+        mission_ok = mslot.valid and t - mslot.stamp <= node.policy.leader_timeout
+        # The formation is judged against the leader only while there is one: with the
+        # mission lost the vehicles hold, and their distance to where the leader would be
+        # says nothing about the formation.
+        if self.fault is not None or (mission_ok and self._formation_fault(t, s)):
             # The formation was abandoned: the vehicle holds where it is for the rest of
             # the window instead of being flown into its limits.
             c["fault_hold_steps"] += 1
@@ -762,7 +766,6 @@ class VehicleAgentProcess(AgentProcess):
             self.record.u[k] = u
             self.pub_cmd.put(encode_cmd(self.id, self.cmd_seq.next(), t, k, list(u)))
             return
-        mission_ok = mslot.valid and t - mslot.stamp <= node.policy.leader_timeout
         if not self._warm(t):
             # Start the law only once every input is there: a neighbour appearing in the
             # first steps is a jump in the consensus error that the sliding variable sees.
