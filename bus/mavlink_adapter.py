@@ -273,6 +273,10 @@ class LinkStatus:
     origin_source: str | None
     command_source: str
     counters: dict[str, int] = field(default_factory=dict)
+    # The vehicle's clock (LOCAL_POSITION_NED time_boot_ms) against ours over the last
+    # ~5 s: 1.0 on a real vehicle; below 1 a SITL that cannot keep real time on this
+    # machine, whose tracking then lags every wall-clock trajectory. None until known.
+    time_rate: float | None = None
 
 
 def consensus_setpoint(
@@ -440,6 +444,8 @@ class VehicleLink:
         self._last_heartbeat = -math.inf
         self._relative_alt: float | None = None
         self._gps_fix: int | None = None  # GPS_RAW_INT.fix_type, when the autopilot sends it
+        self._rate_anchor: tuple[float, int] | None = None
+        self._time_rate: float | None = None
         self._prearm_ok: bool | None = None  # SYS_STATUS pre-arm bit, when it is reported
         self._prearm_text = ""  # the autopilot's last "PreArm: ..." STATUSTEXT
         self._home_amsl: float | None = None
@@ -655,6 +661,7 @@ class VehicleLink:
                 origin_source=self._origin_source,
                 command_source=self._source,
                 counters=dict(self.counters),
+                time_rate=self._time_rate,
             )
 
     def last_sent(self) -> Setpoint | None:
@@ -964,6 +971,7 @@ class VehicleLink:
                 return
             with self._lock:
                 self._local = (p, v, now, msg.time_boot_ms)
+                self._track_time_rate(now, msg.time_boot_ms)
         elif kind == "GLOBAL_POSITION_INT":
             self._on_global(msg)
         elif kind == "GPS_GLOBAL_ORIGIN":
@@ -996,6 +1004,25 @@ class VehicleLink:
             bit = mavlink.MAV_SYS_STATUS_PREARM_CHECK
             if msg.onboard_control_sensors_present & bit:
                 self._prearm_ok = bool(msg.onboard_control_sensors_health & bit)
+
+    def _track_time_rate(self, now: float, boot_ms: int) -> None:
+        """Vehicle seconds per link second over windows of ~5 s (caller holds the lock)."""
+        anchor = self._rate_anchor
+        if anchor is None or boot_ms < anchor[1]:  # first sample, or the autopilot rebooted
+            self._rate_anchor = (now, boot_ms)
+            return
+        span = now - anchor[0]
+        if span >= 5.0:
+            self._time_rate = (boot_ms - anchor[1]) * 1e-3 / span
+            self._rate_anchor = (now, boot_ms)
+            if self._time_rate < 0.95:
+                self._rlog(
+                    logging.WARNING,
+                    "time-rate",
+                    "the vehicle's clock runs at %.2fx real time (a SITL starved of CPU?): "
+                    "its tracking will lag",
+                    self._time_rate,
+                )
 
     def _on_heartbeat(self, msg: mavlink.MAVLink_heartbeat_message) -> None:
         kinds = {

@@ -493,3 +493,18 @@ def test_an_arm_refused_for_good_is_not_retried(make) -> None:
         link.arm(retry_s=2.0)
     assert time.monotonic() - t0 < 8.0  # gave up at its deadline
     assert link.counters["arm_retries"] >= 1
+
+
+def test_a_vehicle_clock_slower_than_real_time_is_measured(make) -> None:
+    # A SITL starved of CPU runs its physics slower than the wall clock; its tracking of
+    # any wall-clock trajectory then lags, and the link says so (status().time_rate).
+    sim, link = make("px4")
+    link.wait_ready(10.0)
+    with link._lock:  # noqa: SLF001 - drive the estimator with a known clock
+        link._rate_anchor = None
+        for k in range(12):  # 0.5 s of link time, 0.4 s of vehicle time, per sample
+            link._track_time_rate(1000.0 + 0.5 * k, 10_000 + 400 * k)
+    assert link.status().time_rate == pytest.approx(0.8)
+    with link._lock:  # noqa: SLF001 - an autopilot reboot restarts the measurement
+        link._track_time_rate(1010.0, 5)
+        assert link._rate_anchor == (1010.0, 5)

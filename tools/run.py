@@ -989,6 +989,7 @@ class VehicleLauncher(Launcher):
                     "conn": c,
                     "autopilot": (agents[i].get("vehicle") or {}).get("autopilot"),
                     "landed": (agents[i].get("vehicle") or {}).get("landed"),
+                    "time_rate": (agents[i].get("vehicle") or {}).get("time_rate"),
                     "exit_code": agents[i].get("exit_code"),
                 }
                 for i, c in zip(sc.agent_ids, self.conns, strict=True)
@@ -1025,6 +1026,13 @@ class VehicleLauncher(Launcher):
                 )
             for i, why in metrics["formation_faults"].items():
                 print(f"agent {i}: FORMATION FAULT, vehicle held: {why}")
+            for v in extra["vehicles"]:
+                rate = v.get("time_rate")
+                if rate is not None and rate < 0.95:
+                    print(
+                        f"agent {v['agent']}: its vehicle's clock ran at {rate:.2f}x real time "
+                        "(a SITL without enough CPU): its errors measure the machine"
+                    )
             if metrics["formation_ok"] is not None:
                 print(f"formation_ok: {metrics['formation_ok']}")
             print(f"wrote {self.out}/metrics.json, vehicle-<i>.npz, processes.json, logs/")

@@ -884,6 +884,8 @@ class VehicleAgentProcess(AgentProcess):
             counters["link_holds"] = int(status.counters.get("holds", 0))
             counters["setpoints_sent"] = int(status.counters.get("setpoints_sent", 0))
             counters["clamped_accel"] = int(status.counters.get("clamped_accel", 0))
+            if status.time_rate is not None:
+                counters["vehicle_time_rate"] = round(status.time_rate, 4)
         counters["vehicle_mode_code"] = int(self._mode)
         return counters
 
@@ -912,6 +914,7 @@ class VehicleAgentProcess(AgentProcess):
             "autopilot": self.autopilot,
             "landed": self.landed,
             "formation_fault": self.fault,
+            "time_rate": None if self.link is None else self.link.status().time_rate,
             "events": self.events,
             "link": dict(self.link.counters) if self.link is not None else {},
         }
