@@ -126,8 +126,13 @@ def processes(out: Path) -> list[dict]:
 
 
 def pid_of(out: Path, role: str, ident: int) -> int:
-    """The pid ``swarm run`` lists for part (role, id) in ``OUT/processes.json``."""
-    return next(p["pid"] for p in processes(out) if p["role"] == role and p["id"] == ident)
+    """The pid ``swarm run`` lists for part (role, id) in ``OUT/processes.json`` (an agent:
+    the process that hosts it)."""
+    return next(
+        p["pid"]
+        for p in processes(out)
+        if p["role"] == role and (ident in p["agents"] if "agents" in p else p["id"] == ident)
+    )
 
 
 def wait_for_agents(

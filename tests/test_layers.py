@@ -23,8 +23,9 @@ TOOLS = {
     "fastpath": 0,
     "lockstep_inbox": 0,
     "figures": 0,
-    # process roles: plant, leader, agent, vehicle agent, recorder, bench workers
+    # process roles: plant, leader, agent, agent host, vehicle agent, recorder, bench workers
     "processes": 1,
+    "hosts": 1,
     "vehicles": 1,
     "record": 1,
     "bench_workers": 1,

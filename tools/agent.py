@@ -1,5 +1,9 @@
 """``swarm agent SCENARIO --id I``: one agent's controller as one Zenoh process.
 
+``--id 1,2,3`` (or ``--id 1 --id 2 --id 3``) hosts several agents in this one process:
+one Zenoh session and one fixed-step loop, each agent still on its own keys with its
+own liveliness token (``tools.hosts``); co-hosted neighbours exchange states in memory.
+
 Senses ``ns/plant/<i>/meas``, publishes ``ns/agent/<i>/state``, reads its
 neighbours' states (and the leader's ref if b_i > 0), publishes
 ``ns/plant/<i>/cmd`` and a health message at ~10 Hz (and a final one at exit).
@@ -12,6 +16,7 @@ from __future__ import annotations
 import argparse
 
 from .common import fault_plan, load_scenario
+from .hosts import parse_ids, run_agent_host
 from .processes import (
     add_process_args,
     log,
@@ -32,7 +37,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_process_args(p)
-    p.add_argument("--id", type=int, required=True, help="agent id (>= 1)")
+    p.add_argument(
+        "--id",
+        action="append",
+        required=True,
+        metavar="I[,J...]",
+        help="agent id (>= 1); several (--id 1,2,3 or repeated) host those agents in this one "
+        "process: one session, one loop, each on its own keys",
+    )
     p.add_argument(
         "--phase",
         type=float,
@@ -61,6 +73,18 @@ def cli_main(role: str, args: argparse.Namespace) -> int:
         return run_plant(sc, opts)
     if role == "leader":
         return run_leader(sc, opts)
+    try:
+        ids = parse_ids(args.id)
+    except ValueError as exc:
+        log.error("agent: %s", exc)
+        return 2
     if getattr(args, "mavlink", None):
-        return run_vehicle_agent(sc, args.id, opts, args)
-    return run_agent(sc, args.id, opts, fault_plan(sc, args))
+        if len(ids) != 1:
+            # A vehicle agent owns its MAVLink link: one vehicle per process.
+            log.error("agent: --mavlink flies one vehicle: give one --id, not %s", ids)
+            return 2
+        args.id = ids[0]
+        return run_vehicle_agent(sc, ids[0], opts, args)
+    if len(ids) == 1:
+        return run_agent(sc, ids[0], opts, fault_plan(sc, args))
+    return run_agent_host(sc, ids, opts, fault_plan(sc, args))

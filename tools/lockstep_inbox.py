@@ -68,12 +68,14 @@ class LockstepInbox:
         self.dropped = 0
         self.wakeups = 0
         self._rings: list[tuple[str, int, Any, str]] = []  # (kind, ident, subscriber, key)
-        self._session: zenoh.Session | None = None
+        self._session: zenoh.Session | None = None  # the watchdog runs while it is open
+        self._sessions: list[zenoh.Session] = []  # per slot: a host may feed from several
         self._token = os.urandom(16)
         self._put_kind = zenoh.SampleKind.PUT
         self._local = zenoh.Locality.SESSION_LOCAL
-        # (deadline, key) while the process's thread blocks in recv; read by other threads.
-        self._waiting: tuple[float, str] | None = None
+        # (deadline, key, session) while the process's thread blocks in recv; read by other
+        # threads.
+        self._waiting: tuple[float, str, Any] | None = None
         self._watchdog: threading.Thread | None = None
         self._pushed: deque[Item] = deque()  # items handed over by put (tests, tools)
         self._lock = threading.Lock()
@@ -81,9 +83,11 @@ class LockstepInbox:
 
     def add(self, bus: Bus, key: str, kind: str, ident: int) -> int:
         """Subscribe to ``key``; returns its slot (for ``take(wait_on=...)``)."""
-        self._session = bus.session
+        if self._session is None:
+            self._session = bus.session
         subscriber = bus.subscribe_ring(key, self.capacity)
         self._rings.append((kind, ident, subscriber, key))
+        self._sessions.append(bus.session)  # a wake must come from the ring's own session
         return len(self._rings) - 1
 
     def put(self, kind: str, ident: int, payload: bytes) -> None:
@@ -100,10 +104,9 @@ class LockstepInbox:
         """End a blocked ``take`` now (e.g. a liveliness change); a no-op if none is blocked."""
         waiting = self._waiting
         if waiting is not None:
-            self._wake_key(waiting[1])
+            self._wake_key(waiting[1], waiting[2])
 
-    def _wake_key(self, key: str) -> None:
-        session = self._session
+    def _wake_key(self, key: str, session: Any) -> None:
         if session is None:
             return
         try:
@@ -169,7 +172,7 @@ class LockstepInbox:
                 target=self._watch, name="lockstep-watchdog", daemon=True
             )
             self._watchdog.start()
-        self._waiting = (time.monotonic() + timeout, key)
+        self._waiting = (time.monotonic() + timeout, key, self._sessions[slot])
         if self._pushed:  # put before _waiting was set: its wake went nowhere
             self._waiting = None
             self._drain(out)
@@ -190,4 +193,4 @@ class LockstepInbox:
             time.sleep(WATCH_S)
             waiting = self._waiting
             if waiting is not None and time.monotonic() >= waiting[0]:
-                self._wake_key(waiting[1])
+                self._wake_key(waiting[1], waiting[2])

@@ -7,7 +7,15 @@ at ``--listen`` (default tcp/127.0.0.1:7447, a free port if that one is taken):
 every part connects there and the peers mesh by gossip; outside sessions (e.g.
 ``swarm record`` on another terminal) join at the same endpoint.
 
-Writes DIR/processes.json ([{role, id, pid}]) once the processes are started
+Agents are packed into agent hosts (``tools.hosts``: one process, one Zenoh session and
+one loop for several agents) by ``pack_agents``: as few hosts as the machine needs, at
+most ``AGENTS_PER_HOST`` agents each and at most one host per core beyond the first
+(all agents in one host on a 2-core machine); ``--agents-per-process N`` packs N per
+process, 1 being the field layout (one process per agent). The packing is printed at
+start ("agents 1-4 in 1 host").
+
+Writes DIR/processes.json ([{role, id, pid, restarts, agents}]: an agent process's
+``id`` is its first agent, ``agents`` every agent it hosts) once the processes are started
 and again when all are up; shows live progress (simulated time, worst current
 tracking error, overruns, dropped messages) from the agents' health messages;
 stops everything on Ctrl-C or when a part fails (SIGTERM to each process group,
@@ -55,6 +63,7 @@ from .common import (
     out_dir,
     write_json,
 )
+from .hosts import host_name, ids_text
 from .processes import (
     EXIT_PEER_GONE,
     MODES,
@@ -80,6 +89,9 @@ log = logging.getLogger("swarm.run")
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 DEFAULT_SECURE_LISTEN = "tls/127.0.0.1:7447"
+# A host steps its agents one after the other in one period (~60-100 us each at 1 kHz with
+# its share of Zenoh): up to 8 fit well inside a 1 ms step on a laptop core.
+AGENTS_PER_HOST = 8
 _POLL_S = 0.1
 
 
@@ -155,6 +167,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="on-failure: restart an agent that crashed (realtime; it rejoins with a clean "
         "state); no (default): a crash stops the run",
     )
+    p.add_argument(
+        "--agents-per-process",
+        type=int,
+        default=None,
+        metavar="N",
+        help="agents per agent process (an agent host: one session and one loop for N agents);"
+        " 1 is the field layout, one process per agent. Default: packed to fit the machine "
+        f"(at most {AGENTS_PER_HOST} per host, at most one host per core beyond the first; "
+        "all agents in one host on 2 cores)",
+    )
     p.add_argument("--json", action="store_true", help="print metrics.json instead of the table")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     add_run_args(p)
@@ -194,6 +216,52 @@ def _endpoint(proto: str, host: str, port: int) -> str:
     return f"{proto}/[{host}]:{port}" if ":" in host else f"{proto}/{host}:{port}"
 
 
+# -- packing -----------------------------------------------------------------------------------
+
+
+def pack_agents(
+    ids: Sequence[int], per_process: int | None = None, cores: int | None = None
+) -> list[list[int]]:
+    """The agents of each agent process, in ``ids`` order (contiguous, balanced).
+
+    ``per_process`` N: ceil(len / N) processes. Default (None): hosts = ceil(len /
+    ``AGENTS_PER_HOST``), at most ``cores - 1`` (one core is left to the plant, the
+    leader and the recorder) and at least 1: every agent in one host on 2 cores, 16
+    agents in 2 hosts of 8 on 4 cores. Fewer processes cost less CPU (one interpreter,
+    one session, one set of wake-ups); more hosts only help once a host's period is full.
+    """
+    ids = list(ids)
+    if not ids:
+        return []
+    if per_process is not None:
+        if per_process < 1:
+            raise ValueError(f"--agents-per-process must be >= 1, got {per_process}")
+        hosts = -(-len(ids) // per_process)
+    else:
+        cores = cores if cores is not None else (os.cpu_count() or 1)
+        hosts = max(1, min(-(-len(ids) // AGENTS_PER_HOST), cores - 1))
+    hosts = min(hosts, len(ids))
+    base, extra = divmod(len(ids), hosts)
+    out, start = [], 0
+    for h in range(hosts):
+        size = base + (1 if h < extra else 0)
+        out.append(ids[start : start + size])
+        start += size
+    return out
+
+
+def packing_text(packs: Sequence[Sequence[int]]) -> str:
+    """``[[1, 2, 3, 4]]`` -> "agents 1-4 in 1 host"; one per process -> "... 4 processes"."""
+    ids = [i for p in packs for i in p]
+    if all(len(p) == 1 for p in packs):
+        return f"agents {ids_text(ids)} in {len(packs)} process{'es' if len(packs) > 1 else ''}"
+    groups = ", ".join(ids_text(p) for p in packs)
+    n = len(packs)
+    return f"agents {ids_text(ids)} in {n} host{'s' if n > 1 else ''}" + (
+        f" ({groups})" if n > 1 else ""
+    )
+
+
 # -- parts -------------------------------------------------------------------------------------
 
 
@@ -209,10 +277,17 @@ class Part:
     cpu_s: float | None = None  # user + system CPU seconds, known once reaped
     log_file: IO[bytes] | None = field(default=None, repr=False)
     restarts: int = 0
+    agents: list[int] = field(default_factory=list)  # an agent process: every agent it hosts
 
     @property
     def name(self) -> str:
-        return f"agent {self.id}" if self.role == "agent" else self.role
+        return host_name(self.agents or [self.id]) if self.role == "agent" else self.role
+
+    def tokens(self) -> list[tuple[str, int]]:
+        """The liveliness tokens this part declares (a host: one per hosted agent)."""
+        if self.role == "agent" and self.agents:
+            return [("agent", i) for i in self.agents]
+        return [(self.role, self.id)]
 
     @property
     def pid(self) -> int:
@@ -342,9 +417,20 @@ class Launcher:
         self.parts.append(
             Part("leader", 0, [*py, "leader", *leader_args], self.logs / "leader.log")
         )
-        for i in self.sc.agent_ids:
-            argv = [*py, "agent", *common, "--id", str(i), *self._fault_args()]
-            self.parts.append(Part("agent", i, argv, self.logs / f"agent-{i}.log"))
+        for ids in self.packing():
+            arg = ",".join(map(str, ids))
+            argv = [*py, "agent", *common, "--id", arg, *self._fault_args()]
+            log_name = f"agent-{ids[0]}.log" if len(ids) == 1 else f"agents-{ids_text(ids)}.log"
+            self.parts.append(Part("agent", ids[0], argv, self.logs / log_name, agents=ids))
+
+    hosts_agents = True  # False: one process per agent whatever the flag (vehicle agents)
+
+    def packing(self) -> list[list[int]]:
+        """The agents of each agent process (``pack_agents``; ``--agents-per-process``)."""
+        per = getattr(self.args, "agents_per_process", None)
+        if not self.hosts_agents:
+            per = 1
+        return pack_agents(self.sc.agent_ids, per)
 
     def record_decimate(self) -> int:
         """Realtime: 10, so the recorder's share of CPU stays small; lockstep: every sample."""
@@ -440,7 +526,13 @@ class Launcher:
         write_json(
             self.out / "processes.json",
             [
-                {"role": p.role, "id": p.id, "pid": p.pid, "restarts": p.restarts}
+                {
+                    "role": p.role,
+                    "id": p.id,
+                    "pid": p.pid,
+                    "restarts": p.restarts,
+                    **({"agents": p.agents} if p.agents else {}),
+                }
                 for p in self.parts
             ],
         )
@@ -563,6 +655,9 @@ class Launcher:
             bus.subscribe(keys.all_agent_health(self.ns), self.on_health)
             watcher = bus.watch_liveliness()
             self.build_parts()
+            if not self.args.json:
+                packs = [p.agents for p in self.parts if p.role == "agent"]
+                print(f"swarm run: {packing_text(packs)}", file=sys.stderr)
             try:
                 self.spawn()
                 code = self.supervise(watcher)
@@ -583,7 +678,7 @@ class Launcher:
         plant_done = False
         plant_done_at = 0.0
         progress = None if (args.quiet or args.json) else Progress(f"run {sc.name} ({self.mode})")
-        expected = [(p.role, p.id) for p in self.parts]
+        expected = [token for p in self.parts for token in p.tokens()]
         while True:
             self.poll()
             failed = [p for p in self.parts if p.exit_code not in (None, 0) and not p.stopped_by_us]
@@ -607,7 +702,9 @@ class Launcher:
             if not up:
                 alive = watcher.alive()
                 missing = [
-                    p for p in self.parts if (p.role, p.id) not in alive and p.exit_code is None
+                    p
+                    for p in self.parts
+                    if p.exit_code is None and any(t not in alive for t in p.tokens())
                 ]
                 if all(r in alive or self._exited_ok(r) for r in expected) or not missing:
                     up = True
@@ -686,7 +783,7 @@ class Launcher:
         return False
 
     def _exited_ok(self, role_id: tuple[str, int]) -> bool:
-        return any((p.role, p.id) == role_id and p.exit_code == 0 for p in self.parts)
+        return any(role_id in p.tokens() and p.exit_code == 0 for p in self.parts)
 
     def _part(self, role: str, ident: int = 0) -> Part:
         return next(p for p in self.parts if p.role == role and p.id == ident)
@@ -758,6 +855,7 @@ class Launcher:
                     "exit_code": p.exit_code,
                     "cpu_s": p.cpu_s,
                     "restarts": p.restarts,
+                    **({"agents": p.agents} if p.agents else {}),
                 }
                 for p in self.parts
             ],
@@ -861,6 +959,8 @@ def parse_vehicles(text: str, ids: Sequence[int]) -> list[str]:
 
 class VehicleLauncher(Launcher):
     """``swarm run`` for vehicles: SITLs (or ``--vehicles``), recorder, leader, agents; no plant."""
+
+    hosts_agents = False  # each vehicle agent owns its MAVLink link: one per process
 
     def __init__(self, sc: Scenario, args: argparse.Namespace) -> None:
         mode = args.mode or sc.bus.get("mode")
