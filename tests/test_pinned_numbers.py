@@ -77,10 +77,10 @@ def inproc_case(name: str) -> dict[str, Any]:
     return pinned_view(result.metrics, result.trace, inproc=True)
 
 
-def lockstep_case(name: str, out: Path) -> dict[str, Any]:
+def lockstep_case(name: str, out: Path, *layout: str) -> dict[str, Any]:
     scenario, overrides = LOCKSTEP[name]
     proc = swarm_run(
-        out, "--listen", free_endpoint(), "--no-record", *sets(overrides), "--quiet",
+        out, "--listen", free_endpoint(), "--no-record", *sets(overrides), *layout, "--quiet",
         scenario=scenario,
     )  # fmt: skip
     _, err = wait_done(proc)
@@ -101,4 +101,11 @@ def test_in_process_numbers_are_pinned(name: str) -> None:
 
 @pytest.mark.parametrize("name", list(LOCKSTEP))
 def test_lockstep_numbers_are_pinned(name: str, tmp_path: Path) -> None:
+    # The default layout: every agent in one host (co-hosted states in memory).
     assert lockstep_case(name, tmp_path) == pins()[name]
+
+
+def test_lockstep_numbers_are_pinned_one_process_per_agent(tmp_path: Path) -> None:
+    # The field layout (every state over Zenoh) gives the very same numbers and trace.
+    name = "lockstep_paper_case1"
+    assert lockstep_case(name, tmp_path, "--agents-per-process", "1") == pins()[name]

@@ -219,7 +219,10 @@ def test_a_killed_realtime_agent_is_restarted_and_the_swarm_reconverges(tmp_path
     # dt = 2 ms keeps the 6 processes inside 2 cores (as tests/test_run.py's realtime test).
     sets = ["sim.dt=0.002", "sim.duration=8.0", "sim.rms_window=[7.0, 8.0]"]
     argv = [sys.executable, "-m", "tools.cli", "run", "paper_case1", "--out", str(tmp_path)]
+    # Two hosts (agents 1-2 and 3-4): killing agent 3's process kills its host, which
+    # restarts both its agents; agents 1 and 2 fly on in theirs.
     argv += ["--mode", "realtime", "--restart", "on-failure", "--no-record", "--quiet"]
+    argv += ["--agents-per-process", "2"]
     argv += ["--listen", entry, *(a for s in sets for a in ("--set", s))]
     proc = subprocess.Popen(
         argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
@@ -233,17 +236,18 @@ def test_a_killed_realtime_agent_is_restarted_and_the_swarm_reconverges(tmp_path
         os.kill(victim, signal.SIGKILL)
         _, err = proc.communicate(timeout=WAIT)
     assert proc.returncode == 0, err
-    assert f"agent 3 (pid {victim}) was killed by SIGKILL; restarted as pid" in err
+    assert f"agents 3-4 (pid {victim}) was killed by SIGKILL; restarted as pid" in err
     new_pid = pid_of(tmp_path, "agent", 3)
-    assert new_pid != victim
+    assert new_pid != victim and pid_of(tmp_path, "agent", 4) == new_pid
     procs = json.loads((tmp_path / "processes.json").read_text())
     assert next(p["restarts"] for p in procs if p["role"] == "agent" and p["id"] == 3) == 1
+    assert next(p["restarts"] for p in procs if p["role"] == "agent" and p["id"] == 1) == 0
     got = json.loads((tmp_path / "metrics.json").read_text())
     [restart] = got["restarts"]
     assert (restart["id"], restart["old_pid"], restart["new_pid"]) == (3, victim, new_pid)
     assert restart["back_after_s"] is not None  # measured; reported, not asserted on
     print(f"agent 3 back after {restart['back_after_s']:.2f} s", file=sys.stderr)
-    log = (tmp_path / "logs" / "agent-3.log").read_text()
+    log = (tmp_path / "logs" / "agents-3-4.log").read_text()
     assert "restarting" in log and "joining at step" in log
     assert got["diverged"] is False and got["steps"] == 4000
     # The restarted agent reconverges: it rejoins along a 2 s trajectory (firmware_py.agent),
@@ -267,5 +271,7 @@ def test_a_killed_realtime_agent_is_restarted_and_the_swarm_reconverges(tmp_path
         pytest.skip(f"agent 1 lost its inputs {starved} times: the leader stalled")
     assert final <= 2e-2
     assert got["per_agent"]["3"]["numeric_faults"] == 0
-    others = [v for i, v in zip(got["agents"], got["rms_tracking"], strict=True) if i != 3]
+    assert got["per_agent"]["4"]["numeric_faults"] == 0
+    assert got["rms_tracking"][got["agents"].index(4)] <= 2e-2  # restarted with 3, back too
+    others = [v for i, v in zip(got["agents"], got["rms_tracking"], strict=True) if i in (1, 2)]
     assert max(others) < peak

@@ -46,13 +46,23 @@ def test_split_endpoint_and_default():
         split_endpoint("127.0.0.1:7447")
 
 
-def test_lockstep_run_with_link_faults_equals_the_in_process_simulator(tmp_path):
-    # Faults apply in the receiving agent on simulated time: deterministic over Zenoh too.
+@pytest.mark.parametrize(
+    ("layout", "packing"),
+    [([], [[1, 2, 3, 4]]), (["--agents-per-process", "2"], [[1, 2], [3, 4]])],
+    ids=["one-host", "two-hosts"],
+)
+def test_lockstep_run_with_link_faults_equals_the_in_process_simulator(tmp_path, layout, packing):
+    # Faults apply in the receiving agent on simulated time: deterministic over Zenoh too,
+    # and on the links between co-hosted agents (in memory) exactly as on the bus's.
     overrides = short(1.0)
     faults = ["--latency", "2ms", "--jitter", "1ms", "--loss", "5%", "--seed", "3"]
-    proc = swarm_run(tmp_path, "--listen", free_endpoint(), *sets(overrides), *faults, "--quiet")
+    proc = swarm_run(
+        tmp_path, "--listen", free_endpoint(), *sets(overrides), *faults, *layout, "--quiet"
+    )
     out, err = wait_done(proc)
     assert proc.returncode == 0, err
+    text = "agents 1-4 in 1 host" if len(packing) == 1 else "agents 1-4 in 2 hosts (1-2, 3-4)"
+    assert f"swarm run: {text}" in err
 
     sc = load("paper_case1", overrides)
     plan = FaultPlan.from_config(cli_faults("2ms", "1ms", "5%"), 3)
@@ -66,9 +76,14 @@ def test_lockstep_run_with_link_faults_equals_the_in_process_simulator(tmp_path)
         assert sum(link["dropped"] for link in got["faults"][i].values()) > 0
     procs = processes(tmp_path)
     roles = sorted((p["role"], p["id"]) for p in procs)
-    expected = [("agent", 1), ("agent", 2), ("agent", 3), ("agent", 4), ("leader", 0), ("plant", 0)]
+    expected = sorted([*(("agent", ids[0]) for ids in packing), ("leader", 0), ("plant", 0)])
     assert [r for r in roles if r[0] != "recorder"] == expected
+    assert [p["agents"] for p in procs if p["role"] == "agent"] == packing
+    assert [p["agents"] for p in got["processes"] if p["role"] == "agent"] == packing
     assert all(p["exit_code"] == 0 for p in got["processes"])
+    for ids in packing:  # one process per host, each agent's report names it
+        pids = {json.loads((tmp_path / f"agent-{i}.json").read_text())["host"]["pid"] for i in ids}
+        assert pids == {pid_of(tmp_path, "agent", ids[0])}
     for key in ("overruns", "loop_jitter_us_p99", "rejected_messages"):
         assert len(got[key]) == 4, key
     if any(p["role"] == "recorder" for p in procs):

@@ -79,9 +79,9 @@ Item = tuple[str, int, bytes]
 
 
 def ids_text(ids: Sequence[int]) -> str:
-    """``[1, 2, 3, 4]`` -> "1-4"; ``[1, 3, 5]`` -> "1,3,5"; ``[2]`` -> "2"."""
+    """``[1, 2, 3, 4]`` -> "1-4"; ``[3, 4]`` -> "3-4"; ``[1, 3, 5]`` -> "1,3,5"; ``[2]`` -> "2"."""
     ids = list(ids)
-    if len(ids) > 2 and ids == list(range(ids[0], ids[0] + len(ids))):
+    if len(ids) >= 2 and ids == list(range(ids[0], ids[0] + len(ids))):
         return f"{ids[0]}-{ids[-1]}"
     return ",".join(map(str, ids))
 

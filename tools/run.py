@@ -420,7 +420,11 @@ class Launcher:
         for ids in self.packing():
             arg = ",".join(map(str, ids))
             argv = [*py, "agent", *common, "--id", arg, *self._fault_args()]
-            log_name = f"agent-{ids[0]}.log" if len(ids) == 1 else f"agents-{ids_text(ids)}.log"
+            log_name = (
+                f"agent-{ids[0]}.log"
+                if len(ids) == 1
+                else f"agents-{ids_text(ids).replace(',', '_')}.log"
+            )
             self.parts.append(Part("agent", ids[0], argv, self.logs / log_name, agents=ids))
 
     hosts_agents = True  # False: one process per agent whatever the flag (vehicle agents)
