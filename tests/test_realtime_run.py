@@ -202,9 +202,9 @@ def test_a_short_realtime_run_converges_with_a_decimated_recording(tmp_path):
     assert 0 < record["by_kind"]["state"] < published_states / 2
     assert record["by_kind"]["health"] > 0
     cpu = {(p["role"], p["id"]): p["cpu_s"] for p in got["processes"]}
-    assert set(cpu) == {("recorder", 0), ("plant", 0), ("leader", 0)} | {
-        ("agent", i) for i in got["agents"]
-    }
+    hosted = [i for p in got["processes"] if p["role"] == "agent" for i in p["agents"]]
+    assert sorted(hosted) == got["agents"]  # every agent in exactly one process
+    assert {r for r in cpu if r[0] != "agent"} == {("recorder", 0), ("plant", 0), ("leader", 0)}
     assert all(v is not None and v > 0 for v in cpu.values())
 
 

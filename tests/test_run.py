@@ -143,7 +143,7 @@ def test_a_killed_agent_stops_the_run_naming_it_and_leaves_no_process(tmp_path):
         os.kill(agent3, signal.SIGKILL)
         _, err = wait_done(proc)
     assert proc.returncode != 0
-    assert f"agent 3 (pid {agent3}) was killed by SIGKILL" in err
+    assert f"agents 1-4 (pid {agent3}) was killed by SIGKILL" in err  # agent 3's host
     assert_all_gone([p["pid"] for p in procs])
     assert not (tmp_path / "metrics.json").exists()  # no metrics from an incomplete run
 
@@ -227,7 +227,13 @@ def _inject(entry: str, stop: threading.Event, sent: list[int]) -> None:
 def test_malformed_messages_are_counted_and_dropped_and_change_nothing(tmp_path):
     entry = free_endpoint()
     overrides = short(1.5)
-    proc = swarm_run(tmp_path, "--listen", entry, "--no-record", *sets(overrides), "--quiet")
+    # Two hosts (1-2, 3-4): on the paper's ring every agent has one neighbour in the other
+    # host, whose state key it hears over the bus. (A co-hosted neighbour's state comes in
+    # memory: what is forged on its key never reaches the listener at all.)
+    layout = ["--agents-per-process", "2"]
+    proc = swarm_run(
+        tmp_path, "--listen", entry, "--no-record", *sets(overrides), *layout, "--quiet"
+    )
     stop = threading.Event()
     sent = [0]
     injector = threading.Thread(target=_inject, args=(entry, stop, sent), daemon=True)
