@@ -65,12 +65,14 @@ from .processes import (
     EXIT_PEER_GONE,
     EXIT_STOPPED,
     EXIT_TIMEOUT,
+    TX_QUEUE_KEY,
     AgentProcess,
     ProcessOptions,
     _names,
     _Part,
     die_with_parent,
     session_config,
+    tx_queue_batches,
 )
 
 log = logging.getLogger("swarm.host")
@@ -218,6 +220,9 @@ class AgentHostProcess(_Part):
         except (OSError, ValueError) as exc:  # e.g. a missing certificate
             log.error("%s: %s", self.name, exc)
             return 2
+        queue = tx_queue_batches(len(self.ids) // len(owners))
+        for config in configs.values():
+            config.insert_json5(TX_QUEUE_KEY, str(queue))
         code = EXIT_OK
         with contextlib.ExitStack() as stack:
             opened: dict[int, Bus] = {}

@@ -387,10 +387,35 @@ def loop_counters(stats: Any) -> dict[str, int | float]:
     return _clean_counters(picked)  # drops NaN (no samples yet)
 
 
+# Zenoh's per-priority TX queue, in batches. The control path (state, cmd, meas) is
+# REAL_TIME, express (one batch per message) and dropped after 1 ms in a full queue. The
+# default of 2 batches fits a field agent's 2 messages per step; a host puts 2 per hosted
+# agent, and the plant one meas per agent, in one burst on one link (to the host): with 4
+# agents in 2 batches, lockstep lost a message every ~130 steps (loaded 2-core machine)
+# and waited the plant's 0.5 s re-send each time.
+TX_QUEUE_KEY = "transport/link/tx/queue/size/real_time"
+TX_QUEUE_MAX = 16  # Zenoh's upper bound for a queue size
+
+
+def tx_queue_batches(agents_per_session: int) -> int:
+    """REAL_TIME TX queue batches for a session publishing for that many agents."""
+    return max(2, min(TX_QUEUE_MAX, 2 * agents_per_session + 2))
+
+
 def session_config(
     opts: ProcessOptions, role: str, process_id: int, agent_ids: Sequence[int]
 ) -> Any:
     """The process's Zenoh config: a meshing peer, or (``--secure``) an mTLS client of the hub."""
+    config = _session_config(opts, role, process_id, agent_ids)
+    if role == "plant":
+        # One meas per agent per step, in one burst, all on one link when a host has them.
+        config.insert_json5(TX_QUEUE_KEY, str(tx_queue_batches(len(agent_ids))))
+    return config
+
+
+def _session_config(
+    opts: ProcessOptions, role: str, process_id: int, agent_ids: Sequence[int]
+) -> Any:
     if opts.secure is None:
         return make_config(listen=opts.listen, connect=opts.connect)
     from bus.security import process_name, secure_config_entries
