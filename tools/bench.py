@@ -831,8 +831,9 @@ class _CpuSampler:
             agents = [v for k, v in rates.items() if k.startswith("agent")]
             self.result = {
                 "window_s": span,
-                "cpu_per_agent": sum(agents) / len(agents) if agents else None,
-                "cpu_per_agent_max": max(agents) if agents else None,
+                # Per agent, whatever the packing (an agent host's CPU is its agents').
+                "cpu_per_agent": sum(agents) / self.n_agents if agents else None,
+                "cpu_per_agent_max": max(agents) if agents else None,  # per agent process
                 "cpu_plant": rates.get("plant"),
                 "cpu_leader": rates.get("leader"),
                 "cpu_by_thread": per_thread,
@@ -879,7 +880,7 @@ def try_swarm_size(n_agents: int, seconds: float, tmp: Path, rt_priority: int) -
         ]
         cpu = {
             **cpu,
-            "cpu_per_agent": sum(agent_cpu) / len(agent_cpu) if agent_cpu else None,
+            "cpu_per_agent": sum(agent_cpu) / n_agents if agent_cpu else None,
             "cpu_source": "whole process lifetime / command wall time",
         }
     row.update(

@@ -69,9 +69,11 @@ from .processes import (
     MODES,
     PARENT_ENV,
     TRACE_NAME,
+    TX_QUEUE_KEY,
     StopFlag,
     read_report,
     trace_metrics,
+    tx_queue_batches,
 )
 from .supervise import RESTART_POLICIES, RestartPolicy
 from .vehicles import (
@@ -479,6 +481,9 @@ class Launcher:
         )
         if self.mode == "lockstep":
             _grant_leader_tick(entries["access_control"], self.ns, self.sc.agent_ids[0])
+        # The hub forwards every agent's messages of a step in one burst (from a host: all
+        # at once) to each subscriber's link: a TX queue for that burst, as the plant's.
+        entries[TX_QUEUE_KEY] = tx_queue_batches(len(self.sc.agent_ids))
         return make_config(mode="router", listen=[endpoint], extra=entries)
 
     def spawn(self) -> None:
