@@ -188,7 +188,13 @@ TARGET_KEYS = {
 def test_hostile_messages_at_a_running_lockstep_agent_are_counted_and_change_nothing(tmp_path):
     entry = free_endpoint()
     overrides = ["sim.duration=2.0", "sim.rms_window=[1.0, 2.0]"]
-    proc = swarm_run(tmp_path, "--listen", entry, "--no-record", "--quiet", *sets(overrides))
+    # One process per agent: agent 2 hears its neighbours 1 and 3 over the bus, where the
+    # hostile states are put. (Co-hosted, their states would come in memory and what is
+    # forged on their keys would never reach it: tests/test_run.py's malformed-input test.)
+    layout = ("--agents-per-process", "1")
+    proc = swarm_run(
+        tmp_path, "--listen", entry, "--no-record", "--quiet", *layout, *sets(overrides)
+    )
     sent: dict[str, int] = dict.fromkeys(KINDS, 0)
     defects: set[str] = set()
     with reaped(proc):
