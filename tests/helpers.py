@@ -8,7 +8,6 @@ swarm process that loads a model from ``tests.<module>`` has it there as its cwd
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import threading
@@ -23,6 +22,7 @@ import pytest
 from bus import keys
 from bus.codec import Decoder
 from bus.transport import Bus, make_config
+from tools.common import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 WAIT = 120.0  # upper bound on every wait; tests go on as soon as the event happens
@@ -31,9 +31,12 @@ AGENTS = [1, 2, 3, 4]  # paper case 1
 
 def free_endpoint(proto: str = "tcp") -> str:
     """``tcp/127.0.0.1:PORT`` (or ``tls/...``) on a port that was free a moment ago."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"{proto}/127.0.0.1:{sock.getsockname()[1]}"
+    return f"{proto}/127.0.0.1:{free_port()}"
+
+
+def free_udp_port() -> int:
+    """A UDP port on loopback that was free a moment ago (a PX4-like SITL's API port)."""
+    return free_port(kind="udp")
 
 
 def wait_until(predicate: Callable[[], bool], timeout: float = WAIT) -> bool:

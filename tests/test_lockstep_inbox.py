@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -11,6 +10,7 @@ import pytest
 import zenoh
 
 from bus.transport import Bus, make_config
+from tests.helpers import free_endpoint
 from tools.lockstep_inbox import WATCH_S, LockstepInbox
 
 WAIT = 30.0  # upper bound on every wait; tests finish as soon as the event happens
@@ -19,9 +19,7 @@ WAIT = 30.0  # upper bound on every wait; tests finish as soon as the event happ
 @pytest.fixture
 def buses() -> Iterator[tuple[Bus, Bus]]:
     """Two sessions on loopback: the inbox's, and a remote one that publishes to it."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+    endpoint = free_endpoint()
     with Bus(make_config(listen=[endpoint])) as here, Bus(make_config(connect=[endpoint])) as there:
         yield here, there
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import math
-import socket
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -30,6 +29,7 @@ from bus.mavlink_adapter import (
 )
 from sitl.vehicle import VehicleSim
 from sitl.vehicle_dynamics import ControllerGains
+from tests.helpers import free_udp_port
 
 REF = (47.397742, 8.545594, 488.0)
 FRAME = SwarmFrame(*REF)
@@ -43,12 +43,6 @@ FAST_SIM = dict(
     gains=ControllerGains(kp_xy=1.5, kp_z=1.5, kv_xy=3.0, kv_z=5.0),
 )
 HEIGHT = 1.0
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def eventually(cond: Callable[[], bool], timeout: float = 5.0) -> bool:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -15,6 +14,7 @@ import pytest
 
 from sitl.scenario import load
 from sitl.simulator import Trace
+from tests.helpers import free_endpoint
 from tools.cli import main
 from tools.figures import plot_comparison, run_view
 from tools.record import Recorder
@@ -164,9 +164,7 @@ def test_recomputed_metrics_from_a_zenoh_recording_equal_the_runs(short_sim, tmp
 
     run = copy_run(short_sim, tmp_path / "rec", "metrics.json")
     ns = "reporttest"
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+    endpoint = free_endpoint()
     sc = load("paper_case1", SHORT[1::2])
     with Bus(make_config(listen=[endpoint]), ns=ns) as bus:
         rec = Recorder(bus, run / "run.mcap", ns, sc.n, sc.m)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -19,16 +18,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 import bus.mavlink_adapter  # noqa: F401 - selects MAVLink 2 before pymavlink loads a dialect
 from bus.mavlink_adapter import ARDUPILOT_MODES, PX4_MODES, mode_name
 from sitl.vehicle import VehicleSim
-from tests.helpers import reaped
+from tests.helpers import free_udp_port, reaped
 
 HOME = (47.397742, 8.545594, 488.0)
 REPO = Path(__file__).resolve().parents[1]
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Client:

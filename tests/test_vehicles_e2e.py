@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -28,7 +27,7 @@ from firmware_py.realtime import restore_scheduling, try_realtime
 from sitl.scenario import load
 from sitl.vehicle import VehicleSim
 from sitl.vehicle_dynamics import ControllerGains
-from tests.helpers import free_endpoint
+from tests.helpers import free_endpoint, free_udp_port
 from tools.vehicles import (
     FLYING,
     LAW_HOLD,
@@ -101,12 +100,6 @@ land_timeout = 30.0
 fence_min = [-20.0, -20.0, 0.5]
 fence_max = [20.0, 20.0, 10.0]
 """ + "".join(agents)
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture

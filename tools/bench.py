@@ -27,7 +27,6 @@ import math
 import os
 import platform
 import pstats
-import socket
 import subprocess
 import sys
 import tempfile
@@ -46,7 +45,7 @@ from firmware_py.signals import LeaderSlot, NeighbourSlot
 from sitl.scenario import Scenario, load
 from sitl.simulator import InProcessSimulator
 
-from .common import Progress, fmt
+from .common import Progress, fmt, free_port
 
 REPO = Path(__file__).resolve().parents[1]
 FIRMWARE_AGENT = 1  # paper case 1: neighbours 2 and 4, b = 1
@@ -394,12 +393,6 @@ def bench_firmware(rec: Recording, warmup: int, steps: int, rounds: int = 3) -> 
 
 
 # -- workers ----------------------------------------------------------------------------------
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _worker(*argv: str) -> list[str]:

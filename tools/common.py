@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import socket
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -11,6 +12,15 @@ from typing import Any
 
 from bus.faults import FaultPlan, cli_faults, cli_plant_faults
 from sitl.scenario import Scenario, load
+
+
+def free_port(host: str = "127.0.0.1", kind: str = "tcp") -> int:
+    """A TCP (or UDP) port on ``host`` that was free a moment ago (the one port finder)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock_type = socket.SOCK_DGRAM if kind == "udp" else socket.SOCK_STREAM
+    with socket.socket(family, sock_type) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
 
 
 def add_scenario_args(p: argparse.ArgumentParser) -> None:

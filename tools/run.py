@@ -59,6 +59,7 @@ from .common import (
     add_fault_args,
     add_scenario_args,
     fmt,
+    free_port,
     load_scenario,
     metrics_table,
     out_dir,
@@ -196,13 +197,6 @@ def split_endpoint(endpoint: str) -> tuple[str, str, int]:
     if not sep or not colon or not port.isdigit() or not host:
         raise ValueError(f"--listen {endpoint!r}: expected PROTO/HOST:PORT, e.g. {DEFAULT_LISTEN}")
     return proto, host.strip("[]"), int(port)
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    with socket.socket(family, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
 
 
 def port_is_free(host: str, port: int) -> bool:

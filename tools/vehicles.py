@@ -55,7 +55,6 @@ import math
 import os
 import select
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -76,6 +75,7 @@ from bus.transport import Bus
 from sitl.metrics import DIVERGENCE_BOUND, compute_metrics, window_mask
 from sitl.scenario import Scenario, ScenarioError
 
+from .common import free_port
 from .processes import (
     EXIT_OK,
     EXIT_STOPPED,
@@ -962,12 +962,6 @@ def _add_flight_args(g: Any) -> None:
 # -- vehicle SITL processes -------------------------------------------------------------------
 
 
-def free_udp_port(host: str = "127.0.0.1") -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
-
-
 def home_of(plan: VehiclePlan, spec: VehicleSpec, index: int) -> tuple[float, float, float]:
     """The vehicle's home: its own, else 3 m east of the previous one from the reference."""
     if spec.home is not None:
@@ -1030,7 +1024,7 @@ def start_vehicles(
             if rt_priority:
                 argv += ["--rt-priority", str(rt_priority)]
             if spec.autopilot == "px4":
-                argv += ["--api-port", str(free_udp_port()), "--sim-port", "0"]
+                argv += ["--api-port", str(free_port(kind="udp")), "--sim-port", "0"]
             else:
                 argv += ["--tcp-port", "0"]
             log_path = logs / f"vehicle-{aid}.log"
