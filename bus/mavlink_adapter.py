@@ -76,7 +76,11 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from bus.frames import Geodetic, SwarmFrame, VehicleFrame, ned_to_enu  # noqa: E402
-from bus.reference_trajectory import ReferenceLimits, ReferenceTrajectory  # noqa: E402
+from bus.reference_trajectory import (  # noqa: E402
+    ReferenceLimits,
+    ReferenceTrajectory,
+    check_limits,
+)
 
 log = logging.getLogger(__name__)
 
@@ -213,17 +217,7 @@ class LinkLimits:
     fence_max_enu: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
-        for name in ("max_speed_xy", "max_speed_up", "max_speed_down", "max_accel"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"LinkLimits.{name} must be finite and > 0, got {value!r}")
-        if (self.fence_min_enu is None) != (self.fence_max_enu is None):
-            raise ValueError("give both fence_min_enu and fence_max_enu, or neither")
-        if self.fence_min_enu is not None:
-            lo = np.asarray(self.fence_min_enu, dtype=float)
-            hi = np.asarray(self.fence_max_enu, dtype=float)
-            if lo.shape != (3,) or hi.shape != (3,) or not np.all(lo < hi):
-                raise ValueError("fence must be two 3-vectors with min < max on every axis")
+        check_limits(self, ("max_speed_xy", "max_speed_up", "max_speed_down", "max_accel"))
 
 
 @dataclass(frozen=True)

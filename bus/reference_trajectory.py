@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -65,19 +66,31 @@ class ReferenceLimits:
     fence_max_enu: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
-        for name in (
-            "max_accel_xy",
-            "max_accel_z",
-            "max_speed_xy",
-            "max_speed_up",
-            "max_speed_down",
-            "leash_m",
-        ):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"ReferenceLimits.{name} must be finite and > 0, got {value!r}")
-        if (self.fence_min_enu is None) != (self.fence_max_enu is None):
-            raise ValueError("give both fence_min_enu and fence_max_enu, or neither")
+        check_limits(
+            self,
+            ("max_accel_xy", "max_accel_z", "max_speed_xy", "max_speed_up", "max_speed_down",
+             "leash_m"),
+        )  # fmt: skip
+
+
+def check_limits(limits: ReferenceLimits | Any, positive: tuple[str, ...]) -> None:
+    """Every named field finite and > 0, and the fence box (if any) two 3-vectors, min < max.
+
+    Raises ValueError naming the class and the field: the one check of the link's limits
+    (``LinkLimits``) and the reference's (``ReferenceLimits``).
+    """
+    cls = type(limits).__name__
+    for name in positive:
+        value = getattr(limits, name)
+        if not (math.isfinite(value) and value > 0.0):
+            raise ValueError(f"{cls}.{name} must be finite and > 0, got {value!r}")
+    lo, hi = limits.fence_min_enu, limits.fence_max_enu
+    if (lo is None) != (hi is None):
+        raise ValueError("give both fence_min_enu and fence_max_enu, or neither")
+    if lo is not None:
+        lo_a, hi_a = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+        if lo_a.shape != (3,) or hi_a.shape != (3,) or not np.all(lo_a < hi_a):
+            raise ValueError("fence must be two 3-vectors with min < max on every axis")
 
 
 class ReferenceTrajectory:
