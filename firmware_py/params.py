@@ -97,7 +97,10 @@ class ControllerParams:
     p: tuple[float, float] = (5.0, 5.0)
     a: float = 100.0
     compensation: str = "default"
-    discretisation: str = "implicit"
+    # "paper" stays the default for now: in real time (loop overruns, late and predicted
+    # measurements) the implicit form diverged in 2 of 3 runs of paper case 1 at dt = 2 ms
+    # (in-process it gives 2.7e-6 there). docs/controller.md, "Sampled-data form".
+    discretisation: str = "paper"
 
     @classmethod
     def from_mapping(cls, n: int, table: Mapping[str, Any]) -> ControllerParams:
@@ -147,7 +150,7 @@ class ControllerParams:
             p=_pair("controller.p", table.get("p", 5.0)),
             a=_positive("controller.a", table.get("a", 100.0)),
             compensation=comp,
-            discretisation=table.get("discretisation", "implicit"),
+            discretisation=table.get("discretisation", "paper"),
         )
 
     def __post_init__(self) -> None:

@@ -20,7 +20,7 @@ RUNS = {
     "case1_linear": ("paper_case1", ("controller.law=linear",)),
     "case2_eps0.001": ("paper_case2", (PAPER, "observer.eps=0.001")),
     "case2_eps0.005": ("paper_case2", (PAPER, "observer.eps=0.005")),
-    "case1_implicit": ("paper_case1", ()),  # the default: the sampled-data form (issue 17)
+    "case1_implicit": ("paper_case1", ("controller.discretisation=implicit",)),  # issue 17
 }
 
 
