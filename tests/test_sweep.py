@@ -11,7 +11,7 @@ import matplotlib.image
 import pytest
 
 from tools.cli import main
-from tools.sweep import CSV_COLUMNS, parse_compare, parse_latencies, parse_losses
+from tools.sweep import CSV_COLUMNS, parse_compare, parse_dts, parse_latencies, parse_losses
 
 SHORT = ["--set", "sim.duration=1", "--set", "sim.rms_window=[0.5,1]"]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -97,6 +97,8 @@ def test_tiny_sweep_writes_csv_json_png(tmp_path: Path) -> None:
         (["--compare", "compensation=bogus"], "compensation=bogus"),
         (["--jobs", "0"], "--jobs"),
         (["--jitter", "fast"], "--jitter"),
+        (["--dt", "0,5ms"], "must be > 0"),
+        (["--dt", "5,x"], "--dt: item 2"),
     ],
 )
 def test_bad_inputs_name_the_bad_item(
@@ -126,6 +128,28 @@ def test_parsers() -> None:
         ("controller.alpha=[1,3,3]",),
     ]
     assert variants[2].name == "law=linear"
+    assert parse_dts("0.5,1,2,5,10ms") == [0.5, 1.0, 2.0, 5.0, 10.0]
+    assert parse_dts("20ms,500us") == [0.5, 20.0]
+
+
+def test_dt_sweep_runs_each_control_period(tmp_path: Path) -> None:
+    """``--dt`` is a third axis (sim.dt per cell); latency and loss default to 0 with it."""
+    code, out = sweep(tmp_path, "--dt", "10,20ms", "--compare", "discretisation=paper")
+    assert code == 0
+    _, rows = read_csv(out / "sweep.csv")
+    assert {(r["variant"], float(r["dt_ms"])) for r in rows} == {
+        (v, dt) for v in ("default", "discretisation=paper") for dt in (10.0, 20.0)
+    }
+    for r in rows:
+        assert float(r["latency_ms"]) == 0.0 and float(r["loss"]) == 0.0
+        if r["diverged"] == "false":  # a diverged run stops early
+            assert int(r["steps"]) == round(1.0 / (float(r["dt_ms"]) / 1e3))  # 1 s at dt
+    data = json.loads((out / "sweep.json").read_text())
+    assert data["dt_ms"] == [10.0, 20.0] and data["dt_swept"] is True
+    assert (out / "sweep_dt.png").read_bytes().startswith(PNG_MAGIC)
+    by_dt = (out / "sweep_dt.md").read_text()
+    assert "| discretisation=paper |" in by_dt and "20 ms" in by_dt
+    assert "worst RMS tracking against dt" in (out / "sweep.md").read_text()
 
 
 def test_diverging_variant_is_marked_not_crashed(tmp_path: Path) -> None:

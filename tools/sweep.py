@@ -7,6 +7,13 @@ cores, and writes ``DIR/sweep.csv`` (one row per cell and variant),
 ``DIR/sweep.md`` (a Markdown table per variant) and ``DIR/sweep.png`` (a
 heatmap per variant of the worst agent's RMS tracking error).
 
+``--dt 0.5,1,2,5,10ms`` sweeps the control period ``sim.dt`` as a third axis
+(without it every cell runs at the scenario's own dt). With ``--dt`` and no
+``--latency`` / ``--loss``, those default to 0 (the step-size story alone);
+with more than one dt the tables and heatmaps are per dt, and ``DIR/sweep_dt.md``
+and ``DIR/sweep_dt.png`` (worst RMS against dt, log-log, a line per variant and
+latency/loss cell) are written too.
+
 ``--compare`` takes variant families: ``compensation=none,default`` is two
 variants (``controller.compensation = "none"`` and ``"default"``),
 ``controller.law=linear`` is one. A key without a dot is ``controller.<key>``.
@@ -48,6 +55,7 @@ CSV_COLUMNS = (
     "variant",
     "latency_ms",
     "loss",
+    "dt_ms",
     "worst_rms_tracking",
     "worst_rms_consensus",
     "diverged",
@@ -87,6 +95,7 @@ class Cell:
     jitter_ms: float
     jitter_model: str
     seed: int
+    dt_ms: float = 0.0  # the control period of the cell (in ``overrides`` when swept)
 
 
 # ---------------------------------------------------------------------------
@@ -118,6 +127,19 @@ def split_top_level(text: str) -> list[str]:
 
 def parse_latencies(text: str) -> list[float]:
     """``"0,1,2,5ms"`` -> [0, 1, 2, 5] (ms). A unit on the last item applies to bare numbers."""
+    return _parse_durations(text, "--latency")
+
+
+def parse_dts(text: str) -> list[float]:
+    """``"0.5,1,2,5,10ms"`` -> [0.5, 1, 2, 5, 10] (ms): control periods, each > 0."""
+    values = _parse_durations(text, "--dt")
+    for v in values:
+        if not v > 0.0:
+            raise ValueError(f"--dt: {text!r}: a control period must be > 0, got {v:g} ms")
+    return values
+
+
+def _parse_durations(text: str, flag: str) -> list[float]:
     items = split_top_level(text)
     unit = ""
     last = items[-1] if items else ""
@@ -128,15 +150,13 @@ def parse_latencies(text: str) -> list[float]:
     values = []
     for k, item in enumerate(items):
         if not item:
-            raise ValueError(f"--latency: item {k + 1} of {text!r} is empty")
+            raise ValueError(f"{flag}: item {k + 1} of {text!r} is empty")
         spelled = item if not item[-1:].isdigit() and not item.endswith(".") else item + unit
         try:
-            values.append(parse_duration(spelled, "--latency") * 1e3)
+            values.append(parse_duration(spelled, flag) * 1e3)
         except ValueError as exc:
-            raise ValueError(
-                f"--latency: item {k + 1} ({item!r}) of {text!r}: {_why(exc)}"
-            ) from exc
-    return _ordered(values, "--latency", text)
+            raise ValueError(f"{flag}: item {k + 1} ({item!r}) of {text!r}: {_why(exc)}") from exc
+    return _ordered(values, flag, text)
 
 
 def parse_losses(text: str) -> list[float]:
@@ -254,6 +274,7 @@ def run_cell(cell: Cell) -> dict[str, Any]:
         "variant": cell.variant,
         "latency_ms": cell.latency_ms,
         "loss": cell.loss,
+        "dt_ms": cell.dt_ms,
         "worst_rms_tracking": None,
         "worst_rms_consensus": None,
         "diverged": None,
@@ -362,6 +383,7 @@ def run_error(cell: Cell, message: str) -> dict[str, Any]:
         "variant": cell.variant,
         "latency_ms": cell.latency_ms,
         "loss": cell.loss,
+        "dt_ms": cell.dt_ms,
         "jitter_ms": cell.jitter_ms,
         "seed": cell.seed,
         "error": message,
@@ -400,8 +422,22 @@ def cell_label(row: dict[str, Any]) -> str:
     return "-" if v is None else f"{v:.2e}"
 
 
-def _grid(rows: Sequence[dict[str, Any]], variant: str) -> dict[tuple[float, float], dict]:
-    return {(r["latency_ms"], r["loss"]): r for r in rows if r["variant"] == variant}
+def _grid(
+    rows: Sequence[dict[str, Any]], variant: str, dt_ms: float | None = None
+) -> dict[tuple[float, float], dict]:
+    """The (latency, loss) cells of one variant (and one dt, when given)."""
+    return {
+        (r["latency_ms"], r["loss"]): r
+        for r in rows
+        if r["variant"] == variant and (dt_ms is None or r.get("dt_ms") == dt_ms)
+    }
+
+
+def _panels(variants: Sequence[str], dts_ms: Sequence[float] | None) -> list[tuple[str, str, Any]]:
+    """(title, variant, dt) per table or heatmap: one per variant, or per variant and dt."""
+    if not dts_ms or len(dts_ms) < 2:
+        return [(name, name, None) for name in variants]
+    return [(f"{name}, dt = {dt:g} ms", name, dt) for name in variants for dt in dts_ms]
 
 
 def markdown_tables(
@@ -409,14 +445,15 @@ def markdown_tables(
     variants: Sequence[str],
     latencies_ms: Sequence[float],
     losses: Sequence[float],
+    dts_ms: Sequence[float] | None = None,
 ) -> str:
-    """One Markdown table per variant: loss down, latency across, worst RMS tracking in cells."""
+    """A Markdown table per variant (and dt): loss down, latency across, worst RMS in cells."""
     parts = []
-    for name in variants:
-        grid = _grid(rows, name)
+    for title, name, dt in _panels(variants, dts_ms):
+        grid = _grid(rows, name, dt)
         head = "| loss \\ latency | " + " | ".join(f"{lat:g} ms" for lat in latencies_ms) + " |"
         rule = "|---|" + "---|" * len(latencies_ms)
-        lines = [f"**{name}**", "", head, rule]
+        lines = [f"**{title}**", "", head, rule]
         for loss in losses:
             cells = [
                 cell_label(grid.get((lat, loss), {"error": "missing"})) for lat in latencies_ms
@@ -426,6 +463,103 @@ def markdown_tables(
     return "\n\n".join(parts) + "\n"
 
 
+def _dt_lines(
+    variants: Sequence[str], latencies_ms: Sequence[float], losses: Sequence[float]
+) -> list[tuple[str, str, float, float]]:
+    """(label, variant, latency, loss) per line of the dt table and figure."""
+    many = len(latencies_ms) * len(losses) > 1
+    return [
+        (f"{name} ({lat:g} ms, {100 * loss:g}%)" if many else name, name, lat, loss)
+        for name in variants
+        for loss in losses
+        for lat in latencies_ms
+    ]
+
+
+def dt_table(
+    rows: Sequence[dict[str, Any]],
+    variants: Sequence[str],
+    latencies_ms: Sequence[float],
+    losses: Sequence[float],
+    dts_ms: Sequence[float],
+) -> str:
+    """Worst RMS tracking against dt: a row per variant (and latency/loss cell), dt across."""
+    by = {(r["variant"], r["latency_ms"], r["loss"], r.get("dt_ms")): r for r in rows}
+    head = "| variant \\ dt | " + " | ".join(f"{dt:g} ms" for dt in dts_ms) + " |"
+    lines = [head, "|---|" + "---|" * len(dts_ms)]
+    for label, name, lat, loss in _dt_lines(variants, latencies_ms, losses):
+        cells = [cell_label(by.get((name, lat, loss, dt), {"error": "missing"})) for dt in dts_ms]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_dt(
+    path: Path,
+    lines: Sequence[tuple[str, Sequence[float], Sequence[float | None]]],
+    title: str = "",
+) -> None:
+    """Worst RMS tracking against dt, log-log: ``lines`` = (label, dt_ms, value or None).
+
+    None (a diverged or failed cell) is drawn as an x on the top edge.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    finite = [v for _, _, ys in lines for v in ys if v is not None and v > 0]
+    top = 10.0 ** math.ceil(math.log10(max(finite))) if finite else 1.0
+    any_bad = False
+    ticks: set[float] = set()
+    for k, (label, xs, ys) in enumerate(lines):
+        ticks.update(xs)
+        ok = [(x, y) for x, y in zip(xs, ys, strict=True) if y is not None and y > 0]
+        (line,) = ax.plot(
+            [x for x, _ in ok], [y for _, y in ok], marker="o", markersize=4, label=label
+        )
+        bad = [x for x, y in zip(xs, ys, strict=True) if y is None or not y > 0]
+        if bad:  # stacked a little per line, so coinciding ones stay visible
+            any_bad = True
+            ax.plot(bad, [top * 1.6**k] * len(bad), "x", color=line.get_color(), markersize=8)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xticks(sorted(ticks), [f"{t:g}" for t in sorted(ticks)])
+    ax.xaxis.set_minor_formatter(NullFormatter())
+    if any_bad:
+        ax.plot([], [], "x", color="0.3", label="diverged")
+    ax.set_xlabel("control period dt (ms)")
+    ax.set_ylabel("worst RMS tracking error")
+    ax.grid(True, which="major", alpha=0.4)
+    ax.legend(fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def dt_series(
+    rows: Sequence[dict[str, Any]],
+    variants: Sequence[str],
+    latencies_ms: Sequence[float],
+    losses: Sequence[float],
+    dts_ms: Sequence[float],
+) -> list[tuple[str, list[float], list[float | None]]]:
+    """The lines of ``plot_dt`` from the sweep's rows (None: diverged or failed)."""
+    by = {(r["variant"], r["latency_ms"], r["loss"], r.get("dt_ms")): r for r in rows}
+    out = []
+    for label, name, lat, loss in _dt_lines(variants, latencies_ms, losses):
+        ys: list[float | None] = []
+        for dt in dts_ms:
+            r = by.get((name, lat, loss, dt)) or {}
+            ok = not r.get("error") and not r.get("diverged")
+            ys.append(r.get("worst_rms_tracking") if ok else None)
+        out.append((label, list(dts_ms), ys))
+    return out
+
+
 def plot_heatmaps(
     path: Path,
     rows: Sequence[dict[str, Any]],
@@ -433,8 +567,9 @@ def plot_heatmaps(
     latencies_ms: Sequence[float],
     losses: Sequence[float],
     title: str = "",
+    dts_ms: Sequence[float] | None = None,
 ) -> None:
-    """A heatmap per variant (log colour of worst RMS tracking), diverged cells hatched with X."""
+    """A heatmap per variant (and dt; log colour of worst RMS tracking), diverged hatched X."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -456,7 +591,8 @@ def plot_heatmaps(
         hi = lo * 10.0
     norm = LogNorm(vmin=lo, vmax=hi)
     cmap = plt.get_cmap("viridis").with_extremes(bad="white")
-    nv = len(variants)
+    panels = _panels(variants, dts_ms)
+    nv = len(panels)
     cols = min(nv, 3)
     nrows = math.ceil(nv / cols)
     # Fixed margins in inches (no layout engine): panels, gaps, labels, colour bar.
@@ -475,9 +611,9 @@ def plot_heatmaps(
         hspace=gap_h / panel_h,
     )
     image = None
-    for idx, name in enumerate(variants):
+    for idx, (panel_title, name, dt) in enumerate(panels):
         ax = axes[idx // cols][idx % cols]
-        grid = _grid(rows, name)
+        grid = _grid(rows, name, dt)
         z = np.full((len(losses), len(latencies_ms)), np.nan)
         for yi, loss in enumerate(losses):
             for xi, lat in enumerate(latencies_ms):
@@ -516,7 +652,7 @@ def plot_heatmaps(
         ax.set_yticks(range(len(losses)), [f"{100 * loss:g}%" for loss in losses])
         ax.set_xlabel("latency (ms)")
         ax.set_ylabel("loss")
-        ax.set_title(name, fontsize=10)
+        ax.set_title(panel_title, fontsize=10)
     for idx in range(nv, nrows * cols):
         axes[idx // cols][idx % cols].set_visible(False)
     if image is not None:
@@ -549,8 +685,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_scenario_args(p)
-    p.add_argument("--latency", default="0,1,2,5,10,20ms", help="latencies, e.g. 0,1,2,5,10,20ms")
-    p.add_argument("--loss", default="0,5,10,20%", help="loss rates, e.g. 0,5,10,20%%")
+    p.add_argument(
+        "--latency",
+        default=None,
+        help="latencies, e.g. 0,1,2,5,10,20ms (default that; 0 with --dt)",
+    )
+    p.add_argument(
+        "--loss", default=None, help="loss rates, e.g. 0,5,10,20%% (default that; 0 with --dt)"
+    )
+    p.add_argument(
+        "--dt",
+        default=None,
+        help="control periods sim.dt to sweep too, e.g. 0.5,1,2,5,10ms (default: the scenario's)",
+    )
     p.add_argument("--jitter", default=None, help="extra delay spread in every cell, e.g. 1ms")
     p.add_argument("--jitter-model", default="uniform", choices=("uniform", "normal", "pareto"))
     p.add_argument("--seed", type=int, default=0, help="seed of every random fault decision")
@@ -567,9 +714,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+DEFAULT_LATENCY = "0,1,2,5,10,20ms"
+DEFAULT_LOSS = "0,5,10,20%"
+
+
 def run(args: argparse.Namespace) -> int:
-    latencies = parse_latencies(args.latency)
-    losses = parse_losses(args.loss)
+    swept_dt = args.dt is not None
+    latencies = parse_latencies(args.latency or ("0ms" if swept_dt else DEFAULT_LATENCY))
+    losses = parse_losses(args.loss or ("0%" if swept_dt else DEFAULT_LOSS))
+    dts = parse_dts(args.dt) if swept_dt else [1e3 * load(args.scenario, args.overrides).dt]
     jitter_ms = parse_duration(args.jitter, "--jitter") * 1e3 if args.jitter else 0.0
     jobs = args.jobs if args.jobs is not None else (os.cpu_count() or 1)
     if jobs < 1:
@@ -579,14 +732,16 @@ def run(args: argparse.Namespace) -> int:
         Cell(
             v.name,
             args.scenario,
-            (*args.overrides, *v.overrides),
+            (*args.overrides, *v.overrides, *((f"sim.dt={dt / 1e3!r}",) if swept_dt else ())),
             lat,
             loss,
             jitter_ms,
             args.jitter_model,
             args.seed,
+            dt,
         )
         for v in variants
+        for dt in dts
         for loss in losses
         for lat in latencies
     ]
@@ -598,18 +753,22 @@ def run(args: argparse.Namespace) -> int:
 
     names = [v.name for v in variants]
     write_csv(d / "sweep.csv", rows)
-    tables = markdown_tables(rows, names, latencies, losses)
-    (d / "sweep.md").write_text(tables)
+    panel_dts = dts if len(dts) > 1 else None
+    tables = markdown_tables(rows, names, latencies, losses, panel_dts)
     jitter_note = f", jitter {jitter_ms:g} ms" if jitter_ms else ""
-    plot_heatmaps(
-        d / "sweep.png",
-        rows,
-        names,
-        latencies,
-        losses,
-        title=f"{Path(args.scenario).stem}: worst RMS tracking error "
-        f"(seed {args.seed}{jitter_note})",
-    )
+    title = f"{Path(args.scenario).stem}: worst RMS tracking error (seed {args.seed}{jitter_note})"
+    written = "sweep.csv, sweep.json, sweep.md and sweep.png"
+    if panel_dts:
+        by_dt = dt_table(rows, names, latencies, losses, dts)
+        (d / "sweep_dt.md").write_text(by_dt)
+        plot_dt(d / "sweep_dt.png", dt_series(rows, names, latencies, losses, dts), title)
+        grid_of_one = len(latencies) * len(losses) == 1  # the dt table says it all
+        tables = f"**worst RMS tracking against dt**\n\n{by_dt}" + (
+            "" if grid_of_one else f"\n{tables}"
+        )
+        written = "sweep.csv, sweep.json, sweep.md, sweep.png, sweep_dt.md and sweep_dt.png"
+    (d / "sweep.md").write_text(tables)
+    plot_heatmaps(d / "sweep.png", rows, names, latencies, losses, title=title, dts_ms=panel_dts)
     write_json(
         d / "sweep.json",
         {
@@ -619,6 +778,8 @@ def run(args: argparse.Namespace) -> int:
             "overrides": list(args.overrides),
             "latency_ms": latencies,
             "loss": losses,
+            "dt_ms": dts,
+            "dt_swept": swept_dt,
             "jitter_ms": jitter_ms,
             "jitter_model": args.jitter_model,
             "seed": args.seed,
@@ -638,8 +799,8 @@ def run(args: argparse.Namespace) -> int:
     for r in errors:
         print(
             f"swarm sweep: cell {r['variant']} {r['latency_ms']:g} ms {100 * r['loss']:g}% "
-            f"failed: {r['error']}",
+            f"dt {r['dt_ms']:g} ms failed: {r['error']}",
             file=sys.stderr,
         )
-    print(f"wrote {d}/sweep.csv, sweep.json, sweep.md and sweep.png")
+    print(f"wrote {d}/{written}")
     return 1 if errors else 0
