@@ -21,6 +21,11 @@ RUNS = {
     "case2_eps0.001": ("paper_case2", (PAPER, "observer.eps=0.001")),
     "case2_eps0.005": ("paper_case2", (PAPER, "observer.eps=0.005")),
     "case1_implicit": ("paper_case1", ()),  # the default: the sampled-data form (issue 17)
+    # Issue 17 at field rates: 1500 and 750 steps, under a second each.
+    "case1_10ms_implicit": ("paper_case1", ("sim.dt=0.01",)),
+    "case1_10ms_paper": ("paper_case1", (PAPER, "sim.dt=0.01")),
+    "case1_20ms_implicit": ("paper_case1", ("sim.dt=0.02",)),
+    "case1_20ms_paper": ("paper_case1", (PAPER, "sim.dt=0.02")),
 }
 
 
@@ -67,3 +72,20 @@ def test_case1_sampled_data_form_reaches_the_papers_table_2_at_1_ms(runs):
     assert not implicit["diverged"]
     assert max(implicit["rms_tracking"]) <= 1.4e-6, implicit["rms_tracking"]
     assert max(paper["rms_tracking"]) > 1.4e-6, paper["rms_tracking"]
+
+
+def test_case1_sampled_data_form_at_10_and_20_ms(runs):
+    """Issue 17 at 100 and 50 Hz with the paper's gains (measured 2.0e-3 and 2.8e-2).
+
+    The issue's targets (<= 1e-3, <= 1e-2) are not met yet (docs/controller.md,
+    "Sampled-data form"); what is claimed: two orders of magnitude below the law
+    sampled as printed at 10 ms (0.23), and bounded at 20 ms where that diverges.
+    """
+    implicit, paper = runs["case1_10ms_implicit"], runs["case1_10ms_paper"]
+    assert not implicit["diverged"]
+    assert max(implicit["rms_tracking"]) <= 3e-3, implicit["rms_tracking"]
+    assert paper["diverged"] or max(paper["rms_tracking"]) > 3e-3, paper["rms_tracking"]
+    implicit, paper = runs["case1_20ms_implicit"], runs["case1_20ms_paper"]
+    assert not implicit["diverged"]
+    assert max(implicit["rms_tracking"]) <= 4e-2, implicit["rms_tracking"]
+    assert paper["diverged"], paper["rms_tracking"]

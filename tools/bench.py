@@ -534,7 +534,30 @@ def bench_inproc(sizes: Sizes) -> dict[str, Any]:
     prof.enable()
     sim.run()
     prof.disable()
-    return {"inproc_realtime_factor": factor, "inproc_profile": profile_summary(prof)}
+    out = {"inproc_realtime_factor": factor, "inproc_profile": profile_summary(prof)}
+    out.update(bench_accuracy(sizes))
+    return out
+
+
+# Issue 17: worst RMS tracking of paper case 1 per control period and discretisation,
+# over the paper's window (10 s < t <= 15 s); --smoke runs it for its own few tenths.
+ACCURACY_DT_MS = (1, 10)
+ACCURACY_FORMS = ("implicit", "paper")
+
+
+def bench_accuracy(sizes: Sizes) -> dict[str, Any]:
+    """``inproc_worst_rms_{dt}ms_{form}``: the step-size story as bench figures (None: diverged)."""
+    window = _window(sizes.inproc_duration) if sizes is SMOKE else []
+    out: dict[str, Any] = {}
+    for dt_ms in ACCURACY_DT_MS:
+        for form in ACCURACY_FORMS:
+            over = [*window, f"sim.dt={dt_ms / 1e3!r}", f"controller.discretisation={form}"]
+            metrics = InProcessSimulator(load("paper_case1", over)).run().metrics
+            worst = metrics.get("worst_rms_tracking")
+            out[f"inproc_worst_rms_{dt_ms}ms_{form}"] = (
+                None if metrics.get("diverged") or worst is None else float(worst)
+            )
+    return out
 
 
 def profile_summary(prof: cProfile.Profile, top: int = 15) -> dict[str, Any]:

@@ -1,9 +1,15 @@
 """``swarm demo``: the paper's two cases and the baseline, in-process and over Zenoh.
 
-Runs paper case 1 (full state), case 2 (output feedback, eps = 0.005 and 0.001),
-the linear baseline of each, and case 1 again as a Zenoh swarm in lockstep (one
-OS process per part), then prints the RMS tables laid out like the paper's
-Tables 2 and 3 with the paper's rows beside ours, and the paths of the figures.
+Runs paper case 1 (full state) with each discretisation of the law (the
+implicit sampled-data form, the default, and ``"paper"``: sampled as printed),
+case 2 (output feedback, eps = 0.005 and 0.001), the linear baseline of each,
+and case 1 again as a Zenoh swarm in lockstep (one OS process per part), then
+prints the RMS tables laid out like the paper's Tables 2 and 3 with the paper's
+rows beside ours, and the paths of the figures.
+
+The step-size story: case 1 at dt = 1, 2, 5, 10, 20 ms with each discretisation
+and the linear baseline (``DT_SWEEP_MS``; the runs above give the 1 ms column),
+as a table and ``dt_sweep.png`` (worst RMS against dt, log-log).
 """
 
 from __future__ import annotations
@@ -17,10 +23,17 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from .common import out_dir, write_json
+from .report import PAPER_TABLES
 
 # (folder, scenario, overrides, label)
 SIM_RUNS = [
-    ("case1", "paper_case1", [], "Proposed law (19), in-process"),
+    ("case1", "paper_case1", [], "Proposed law (19), implicit sampled-data form (default)"),
+    (
+        "case1_paper",
+        "paper_case1",
+        ["controller.discretisation=paper"],
+        "Proposed law (19), sampled as printed (discretisation = paper)",
+    ),
     ("case1_linear", "paper_case1", ["controller.law=linear"], "Linear baseline, in-process"),
     ("case2_eps0.005", "paper_case2", ["observer.eps=0.005"], "Proposed law (43), eps = 0.005"),
     ("case2_eps0.001", "paper_case2", ["observer.eps=0.001"], "Proposed law (43), eps = 0.001"),
@@ -31,6 +44,14 @@ SIM_RUNS = [
         "Linear baseline + plain HGO, eps = 0.001",
     ),
 ]
+
+# The dt sweep of case 1: (name, overrides, the SIM_RUNS folder that is its 1 ms run).
+DT_SWEEP_MS = (1.0, 2.0, 5.0, 10.0, 20.0)
+DT_VARIANTS = (
+    ("implicit (default)", (), "case1"),
+    ("paper", ("controller.discretisation=paper",), "case1_paper"),
+    ("linear baseline", ("controller.law=linear",), "case1_linear"),
+)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -68,19 +89,29 @@ def _sim(folder: str, scenario: str, overrides: list[str]) -> tuple[str, dict]:
     return folder, metrics
 
 
+def _dt_run(overrides: tuple[str, ...], dt_ms: float) -> dict:
+    """Case 1 at one control period, metrics only (in a worker process)."""
+    from .sweep import simulate
+
+    return simulate("paper_case1", [*overrides, f"sim.dt={dt_ms / 1e3!r}"])
+
+
 def run(args: argparse.Namespace) -> int:
     from .report import comparison_table
+    from .sweep import plot_dt
 
     root = out_dir(args.out)
     t0 = time.monotonic()
     results: dict[str, dict] = {}
     print(
-        f"swarm demo: {len(SIM_RUNS)} in-process runs of 15 s each "
+        f"swarm demo: {len(SIM_RUNS)} in-process runs of 15 s each and a dt sweep of case 1 "
         f"({args.jobs} in parallel), then case 1 over Zenoh",
         file=sys.stderr,
     )
     with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
         futures = [pool.submit(_sim, str(root / f), sc, ov) for f, sc, ov, _ in SIM_RUNS]
+        dt_cells = [(name, ov, dt) for name, ov, _ in DT_VARIANTS for dt in DT_SWEEP_MS[1:]]
+        dt_futures = [pool.submit(_dt_run, ov, dt) for _, ov, dt in dt_cells]
         for fut in futures:
             folder, metrics = fut.result()
             results[Path(folder).name] = metrics
@@ -89,6 +120,12 @@ def run(args: argparse.Namespace) -> int:
                 f"{metrics['worst_rms_tracking']!s:>24}  ({time.monotonic() - t0:.0f} s)",
                 file=sys.stderr,
             )
+        dt_results: dict[tuple[str, float], dict] = {
+            (name, DT_SWEEP_MS[0]): results[folder] for name, _, folder in DT_VARIANTS
+        }
+        for (name, _, dt), fut in zip(dt_cells, dt_futures, strict=True):
+            dt_results[(name, dt)] = fut.result()
+        print(f"  done the dt sweep ({time.monotonic() - t0:.0f} s)", file=sys.stderr)
     zenoh_metrics = None
     if not args.no_zenoh:
         zdir = root / "case1_zenoh_lockstep"
@@ -115,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
     labels = {f: label for f, _, _, label in SIM_RUNS}
-    case1 = [(labels[k], results[k]) for k in ("case1", "case1_linear")]
+    case1 = [(labels[k], results[k]) for k in ("case1", "case1_paper", "case1_linear")]
     if zenoh_metrics is not None:
         case1.insert(1, ("Proposed law (19), Zenoh lockstep, 1 process per part", zenoh_metrics))
     case2 = [(labels[k], results[k]) for k in ("case2_eps0.005", "case2_eps0.001", "case2_linear")]
@@ -131,6 +168,21 @@ def run(args: argparse.Namespace) -> int:
         "## Case 2 (Table 3): output feedback with the cascaded high-gain observer",
         "",
         comparison_table(case2),
+        "",
+    ]
+    dt_md, series = _dt_table(dt_results)
+    plot_dt(root / "dt_sweep.png", series, "paper_case1: worst RMS tracking error against dt")
+    (root / "dt_sweep.md").write_text(dt_md)
+    paper_worst = max(PAPER_TABLES["paper_case1"]["proposed"][0])
+    lines += [
+        "## Step size: case 1 against the control period dt",
+        "",
+        f"Worst agent's RMS tracking error. The paper's Table 2 (dt = 1 ms): {paper_worst:.3g}. "
+        'implicit: the sampled-data form (docs/controller.md, "Sampled-data form"); '
+        "paper: the law sampled as printed (forward Euler, tanh).",
+        "",
+        dt_md,
+        f"Figure: {root / 'dt_sweep.png'}",
         "",
     ]
     if zenoh_metrics is not None:
@@ -150,3 +202,22 @@ def run(args: argparse.Namespace) -> int:
     print(text)
     print(f"wrote {root}/demo.md ({time.monotonic() - t0:.0f} s)")
     return 0
+
+
+def _dt_table(
+    dt_results: dict[tuple[str, float], dict],
+) -> tuple[str, list[tuple[str, list[float], list[float | None]]]]:
+    """The dt sweep as a Markdown table (a row per variant) and the lines of its figure."""
+    head = "| dt | " + " | ".join(f"{dt:g} ms" for dt in DT_SWEEP_MS) + " |"
+    rows = [head, "|---|" + "---|" * len(DT_SWEEP_MS)]
+    series = []
+    for name, _, _ in DT_VARIANTS:
+        cells, ys = [], []
+        for dt in DT_SWEEP_MS:
+            m = dt_results[(name, dt)]
+            value = None if m.get("diverged") else m.get("worst_rms_tracking")
+            ys.append(value)
+            cells.append("diverged" if value is None else f"{value:.2e}")
+        rows.append(f"| {name} | " + " | ".join(cells) + " |")
+        series.append((name, list(DT_SWEEP_MS), ys))
+    return "\n".join(rows) + "\n", series
