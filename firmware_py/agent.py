@@ -33,7 +33,12 @@ import math
 from collections.abc import Mapping, Sequence
 
 from .barrier_gain import sampled_gain_cap
-from .consensus import BarrierConsensusLaw, LinearConsensusLaw, taylor_copy
+from .consensus import (
+    CHI_HORIZON_STEPS_OUTPUT,
+    BarrierConsensusLaw,
+    LinearConsensusLaw,
+    taylor_copy,
+)
 from .disturbance_observer import DisturbanceObserver
 from .high_gain_observer import CascadedHighGainObserver, PlainHighGainObserver
 from .model import Model
@@ -91,6 +96,9 @@ class AgentController:
 
         law_cls = BarrierConsensusLaw if self.barrier else LinearConsensusLaw
         self.laws = [law_cls(params, self.neighbour_weights, b, dt, axis=a) for a in range(m)]
+        if self.barrier and measurement == "output":
+            for law in self.laws:  # x_2 is estimated: the short stride (consensus.py)
+                law.chi_steps = CHI_HORIZON_STEPS_OUTPUT
         k2, w2, p2, k02 = params.K[1], params.omega[1], params.p[1], params.K0[1]
         k_max = sampled_gain_cap(params.a, dt)  # as the law's gain (BarrierConsensusLaw)
         self.dobs = [

@@ -496,6 +496,15 @@ _tanh = math.tanh
 # H > 0.83 / (1 - 0.83) ~ 5. Measured on paper case 1: H = 1, 4, 8, 11, 16 gave 3.3e-5,
 # 2.7e-6, 2.9e-7, 6.0e-7, 1.4e-6 at 1 ms and -, 2.7e-2, 2.0e-3, 4.3e-3, 1.0e-2 at 10 ms.
 CHI_HORIZON_STEPS = 8
+# With output feedback (case 2) x_2 is the high-gain observer's, biased by about
+# (gamma_1 / gamma_2) eps y0'' (its steady state on a curved y), so e^(1) of an agent
+# that hears the leader is too. The implicit chi predicts e over the stride,
+# c_0 = e^(0) + H dt e^(1) + ..., which carries that bias into the e^(0) term, where
+# sig(.)^(1/4) amplifies it; the neighbour-coupling chatter the long stride removes
+# (~3e-5 at H = 1) is far below the observer's error there. Measured on paper case 2,
+# eps = 0.001 / 0.005: H = 1 1.37e-3 / 1.69e-2, 8 1.63e-3 / 1.78e-2 ("paper" 1.40e-3 /
+# 1.71e-2).
+CHI_HORIZON_STEPS_OUTPUT = 1
 RATE_SPAN = 0.004  # s between the leader samples differenced for y0^(n+1)
 
 
@@ -648,6 +657,7 @@ class BarrierConsensusLaw(_ConsensusLaw):
         "_gam",
         "_gam_dt",
         "chi_iterations",
+        "chi_steps",
     )
 
     def __init__(
@@ -677,6 +687,9 @@ class BarrierConsensusLaw(_ConsensusLaw):
         self._gam = [0.0] * self.n
         self._gam_dt = math.nan
         self.chi_iterations = 0
+        # The implicit chi's stride in steps (AgentController: CHI_HORIZON_STEPS_OUTPUT
+        # with output feedback).
+        self.chi_steps = CHI_HORIZON_STEPS
         self.reset()
 
     def reset(self) -> None:
@@ -706,7 +719,7 @@ class BarrierConsensusLaw(_ConsensusLaw):
         errors = self.errors
         e = errors.update(x, nu_own, slots, leader, now)
         if self.implicit:
-            chi = self._chi_implicit(e, errors.step_dt * CHI_HORIZON_STEPS)
+            chi = self._chi_implicit(e, errors.step_dt * self.chi_steps)
         else:
             chi = 0.0
             for ek, ak, bk in zip(e, self._alpha, self._beta, strict=True):  # (20), sig inlined

@@ -21,6 +21,8 @@ RUNS = {
     "case2_eps0.001": ("paper_case2", (PAPER, "observer.eps=0.001")),
     "case2_eps0.005": ("paper_case2", (PAPER, "observer.eps=0.005")),
     "case1_implicit": ("paper_case1", ()),  # the default: the sampled-data form (issue 17)
+    "case2_eps0.001_implicit": ("paper_case2", ("observer.eps=0.001",)),
+    "case2_eps0.005_implicit": ("paper_case2", ("observer.eps=0.005",)),
     # Issue 17 at field rates: 1500 and 750 steps, under a second each.
     "case1_10ms_implicit": ("paper_case1", ("sim.dt=0.01",)),
     "case1_10ms_paper": ("paper_case1", (PAPER, "sim.dt=0.01")),
@@ -89,3 +91,19 @@ def test_case1_sampled_data_form_at_10_and_20_ms(runs):
     assert not implicit["diverged"]
     assert max(implicit["rms_tracking"]) <= 4e-2, implicit["rms_tracking"]
     assert paper["diverged"], paper["rms_tracking"]
+
+
+def test_case2_sampled_data_form_within_table_3_and_not_worse_at_eps_0_005(runs):
+    """Issue 17, output feedback: eps = 0.001 within the paper's 1.4e-3 (measured 1.37e-3,
+    1.63e-3 with the full-state stride H = 8 of the implicit chi; "paper" meets it too,
+    1.35e-3: there the error is the observer's own), eps = 0.005 not worse than the law
+    sampled as printed (1.69e-2 against 1.71e-2)."""
+    fine = runs["case2_eps0.001_implicit"]
+    assert not fine["diverged"]
+    assert max(fine["rms_tracking"]) <= 1.4e-3, fine["rms_tracking"]
+    coarse, paper = runs["case2_eps0.005_implicit"], runs["case2_eps0.005"]
+    assert not coarse["diverged"]
+    assert max(coarse["rms_tracking"]) < max(paper["rms_tracking"]), (
+        coarse["rms_tracking"],
+        paper["rms_tracking"],
+    )
