@@ -85,6 +85,7 @@ class ConsensusErrors:
         "_rate_top",
         "_rate_valid",
         "nu_change",
+        "coupled",
     )
 
     def __init__(
@@ -118,6 +119,10 @@ class ConsensusErrors:
         # Per neighbour id (-1: the leader): [x_j,n, nu_j] of the last raw sample.
         self._raw_top_prev: dict[int, list[float]] = {}
         self.nu_change = 0.0
+        # Whether a neighbour's input entered this step (a raw or a predicted sample, with
+        # its nu_j): the Remark 5 coupling. False when every neighbour was replaced by its
+        # leader estimate (compensation "observer" with delayed samples).
+        self.coupled = True
         self.reset()
 
     def reset(self) -> None:
@@ -162,6 +167,7 @@ class ConsensusErrors:
         top_prev = 0.0
         nu_sum = 0.0
         nu_change = 0.0
+        coupled = False
         deg = b
         base = axis * 3
         xj = self._xj
@@ -173,6 +179,7 @@ class ConsensusErrors:
             sx = slot.x
             tau = now - slot.stamp
             if comp_none or tau <= 0.0:
+                coupled = True
                 xj_top = sx[base + 2]
                 e0 += w * (x0 - sx[base])
                 e1 += w * (x1 - sx[base + 1])
@@ -201,6 +208,7 @@ class ConsensusErrors:
                 else:
                     xj[0], xj[1], xj[2], xj[3] = sx[base], sx[base + 1], sx[base + 2], slot.nu[axis]
                     length = 4
+                    coupled = True
                 prev = _taylor_at(xj, length, tau - dt if tau > dt else 0.0, 2)
                 taylor_in_place(xj, length, tau)
                 e0 += w * (x0 - xj[0])
@@ -243,6 +251,7 @@ class ConsensusErrors:
         self.step_dt = dt
         self.e_top_prev = top_prev
         self.nu_change = nu_change
+        self.coupled = coupled
         self.nu_sum = nu_sum
         self.deg_now = deg if deg > 0.0 else self.degree
         return e
@@ -267,6 +276,7 @@ class ConsensusErrors:
         top_prev = 0.0
         nu_sum = 0.0
         nu_change = 0.0
+        coupled = False
         deg = b
         base = axis * n
         xj = self._xj
@@ -278,6 +288,7 @@ class ConsensusErrors:
             sx = slot.x
             tau = now - slot.stamp
             if comp == "none" or tau <= 0.0:
+                coupled = True
                 for k in range(n):
                     e[k] += w * (x[k] - sx[base + k])
                 nuj = slot.nu[axis]
@@ -302,6 +313,7 @@ class ConsensusErrors:
                         xj[k] = sx[base + k]
                     xj[n] = slot.nu[axis]
                     length = n + 1
+                    coupled = True
                 # The same samples one step earlier (tau - dt >= 0 here: a sample is
                 # never used before its stamp).
                 prev = _taylor_at(xj, length, tau - dt if tau > dt else 0.0, nm1)
@@ -341,6 +353,7 @@ class ConsensusErrors:
         self.step_dt = dt
         self.e_top_prev = top_prev
         self.nu_change = nu_change
+        self.coupled = coupled
         self.nu_sum = nu_sum
         self.deg_now = deg if deg > 0.0 else self.degree
         return e
@@ -505,6 +518,12 @@ CHI_HORIZON_STEPS = 8
 # eps = 0.001 / 0.005: H = 1 1.37e-3 / 1.69e-2, 8 1.63e-3 / 1.78e-2 ("paper" 1.40e-3 /
 # 1.71e-2).
 CHI_HORIZON_STEPS_OUTPUT = 1
+# When no neighbour's input entered the step (every neighbour delayed and replaced by its
+# leader estimate), there is no coupling for the stride to damp, and a stride only slows
+# the rejection of the prediction errors delay and loss put into e. Measured on paper
+# case 1 with 5 ms latency + 10 % loss (seed 1), one stride for every step: H = 0, 1, 2,
+# 4, 8, 16 gave 2.26e-5, 2.35e-5, 2.44e-5, 2.64e-5, 3.06e-5, 4.04e-5 ("paper" 2.26e-5).
+CHI_HORIZON_STEPS_UNCOUPLED = 0
 RATE_SPAN = 0.004  # s between the leader samples differenced for y0^(n+1)
 
 
@@ -719,7 +738,9 @@ class BarrierConsensusLaw(_ConsensusLaw):
         errors = self.errors
         e = errors.update(x, nu_own, slots, leader, now)
         if self.implicit:
-            chi = self._chi_implicit(e, errors.step_dt * self.chi_steps)
+            # The long stride only where the Remark 5 coupling is (CHI_HORIZON_STEPS).
+            steps = self.chi_steps if errors.coupled else CHI_HORIZON_STEPS_UNCOUPLED
+            chi = self._chi_implicit(e, errors.step_dt * steps)
         else:
             chi = 0.0
             for ek, ak, bk in zip(e, self._alpha, self._beta, strict=True):  # (20), sig inlined

@@ -11,6 +11,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 import pytest
 
+from bus.faults import FaultPlan, cli_faults
 from sitl.scenario import load
 from sitl.simulator import InProcessSimulator
 
@@ -107,3 +108,13 @@ def test_case2_sampled_data_form_within_table_3_and_not_worse_at_eps_0_005(runs)
         coarse["rms_tracking"],
         paper["rms_tracking"],
     )
+
+
+def test_case1_sampled_data_form_with_latency_and_loss_not_worse_than_today():
+    """Issue 17: 5 ms latency + 10 % loss (seed 1) at 1 ms, not worse than the 2.3e-5 of
+    the law sampled as printed (measured 2.259e-5 against 2.265e-5; 3.06e-5 before the
+    implicit chi dropped its stride when no neighbour's input enters the step)."""
+    plan = FaultPlan.from_config(cli_faults("5ms", None, "10%"), 1)
+    m = InProcessSimulator(load("paper_case1"), plan).run().metrics
+    assert not m["diverged"]
+    assert max(m["rms_tracking"]) <= 2.3e-5, m["rms_tracking"]
