@@ -96,8 +96,8 @@ class AgentController:
 
         law_cls = BarrierConsensusLaw if self.barrier else LinearConsensusLaw
         self.laws = [law_cls(params, self.neighbour_weights, b, dt, axis=a) for a in range(m)]
-        if self.barrier and measurement == "output":
-            for law in self.laws:  # x_2 is estimated: the short stride (consensus.py)
+        if self.barrier and measurement == "output" and n > 2:
+            for law in self.laws:  # x_2.. are estimated: the short stride (consensus.py)
                 law.chi_steps = CHI_HORIZON_STEPS_OUTPUT
         k2, w2, p2, k02 = params.K[1], params.omega[1], params.p[1], params.K0[1]
         k_max = sampled_gain_cap(params.a, dt)  # as the law's gain (BarrierConsensusLaw)
