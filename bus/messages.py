@@ -23,7 +23,7 @@ KIND_CMD = "cmd"
 KIND_HEALTH = "health"
 KINDS = (KIND_STATE, KIND_REF, KIND_MEAS, KIND_CMD, KIND_HEALTH)
 
-ROLES = ("agent", "plant", "leader", "recorder")
+ROLES = ("agent", "plant", "leader", "recorder", "viewer")
 
 
 @dataclass(slots=True)

@@ -92,8 +92,9 @@ def grants(ns: str, role: str, agent_id: int | None = None) -> Grants:
         )
     if role == "leader":
         return Grants(puts=(keys.leader_ref(ns), health), subs=(), token=token)
-    if role == "recorder":
-        # It only listens: a recorder certificate cannot command or impersonate anything.
+    if role in ("recorder", "viewer"):
+        # It only listens: a recorder's or a viewer's certificate cannot command or
+        # impersonate anything.
         return Grants(puts=(), subs=(keys.everything(ns),), token=token)
     if role == HUB_ROLE:
         # The hub's own session is local to the router and not filtered by its ACL.

@@ -23,11 +23,13 @@ TOOLS = {
     "fastpath": 0,
     "lockstep_inbox": 0,
     "figures": 0,
-    # process roles: plant, leader, agent, agent host, vehicle agent, recorder, bench workers
+    # process roles: plant, leader, agent, agent host, vehicle agent, recorder, viewer, bench
+    # workers
     "processes": 1,
     "hosts": 1,
     "vehicles": 1,
     "record": 1,
+    "view": 1,
     "bench_workers": 1,
     # the launcher and its supervision
     "run": 2,

@@ -29,7 +29,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 CA_NAME = "ca"
 CA_COMMON_NAME = "swarm-ca"
 ROUTER_NAME = "router"
-DEFAULT_EXTRA_NAMES = ("plant", "leader", "recorder", ROUTER_NAME)
+DEFAULT_EXTRA_NAMES = ("plant", "leader", "recorder", "viewer", ROUTER_NAME)
 DEFAULT_HOSTS = ("localhost", "127.0.0.1")
 DEFAULT_DAYS = 365
 # The CA outlives the leaves so leaves can be renewed (--reuse-ca) without redistributing it.
@@ -302,7 +302,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         "certs",
         help="make a swarm CA and per-process certificates for --secure",
         description="Make a CA and one certificate per process (agent-<id>, plant, leader, "
-        "recorder, router) for Zenoh mutual TLS with access control.",
+        "recorder, viewer, router) for Zenoh mutual TLS with access control.",
     )
     configure_parser(parser)
     return parser

@@ -15,6 +15,7 @@ COMMANDS = (
     "leader",
     "agent",
     "record",
+    "view",
     "report",
     "sweep",
     "bench",

@@ -151,8 +151,10 @@ def _as_list(value: Any, name: str) -> list[str]:
 def parse_wait_for(text: str) -> tuple[str, int | None]:
     """``recorder`` (any id) or ``recorder:0`` -> (role, id or None)."""
     role, _, ident = text.partition(":")
-    if role not in ("agent", "plant", "leader", "recorder"):
-        raise ValueError(f"--wait-for {text!r}: role must be agent, plant, leader or recorder")
+    if role not in ("agent", "plant", "leader", "recorder", "viewer"):
+        raise ValueError(
+            f"--wait-for {text!r}: role must be agent, plant, leader, recorder or viewer"
+        )
     if not ident:
         return role, None
     if not ident.isdigit():

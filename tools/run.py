@@ -119,6 +119,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ns", default=None, help="key namespace (default: the scenario's, or swarm)")
     p.add_argument("--no-record", action="store_true", help="do not start the recorder")
     p.add_argument(
+        "--view",
+        nargs="?",
+        type=int,
+        const=8765,
+        default=None,
+        metavar="PORT",
+        help="also start `swarm view`: the swarm live in Foxglove at ws://127.0.0.1:PORT "
+        "(default 8765; docs/viewer.md)",
+    )
+    p.add_argument(
         "--record-decimate",
         type=int,
         default=None,
@@ -412,6 +422,15 @@ class Launcher:
             if self.secure is not None:
                 rec += ["--secure", str(self.secure)]
             self.parts.append(Part("recorder", 0, rec, self.logs / "recorder.log"))
+        if getattr(self.args, "view", None) is not None:
+            view = [*py, "view", self.args.scenario]
+            for expr in self.args.overrides:
+                view += ["--set", expr]
+            view += ["--connect", self.listen, "--ns", self.ns, "--port", str(self.args.view)]
+            view += ["--logs", str(self.logs)]
+            if self.secure is not None:
+                view += ["--secure", str(self.secure)]
+            self.parts.append(Part("viewer", 0, view, self.logs / "viewer.log"))
         self.parts.append(Part("plant", 0, [*py, "plant", *plant_args], self.logs / "plant.log"))
         leader_args = list(common)
         if self.mode == "realtime" and self.args.rt_priority:
@@ -507,7 +526,7 @@ class Launcher:
             boost = max(1, self.args.rt_priority - 1)
         part.proc = subprocess.Popen(
             part.argv,
-            stdin=stdin if part.role != "recorder" else subprocess.DEVNULL,
+            stdin=stdin if part.role not in ("recorder", "viewer") else subprocess.DEVNULL,
             stdout=part.log_file,
             stderr=subprocess.STDOUT,
             env=env,
@@ -800,7 +819,16 @@ class Launcher:
         return self._part("plant").exit_code == 0
 
     def tolerate(self, part: Part) -> bool:
-        """Whether a part that failed by itself leaves the others running (vehicle runs)."""
+        """Whether a part that failed by itself leaves the others running (vehicle runs; a
+        viewer, which is only a window on the swarm)."""
+        if part.role == "viewer":
+            if not getattr(part, "tolerated_note", False):
+                part.tolerated_note = True
+                print(
+                    f"swarm run: viewer (pid {part.pid}) {part.describe_exit()}; the swarm runs on",
+                    file=sys.stderr,
+                )
+            return True
         return False
 
     def _exited_ok(self, role_id: tuple[str, int]) -> bool:
