@@ -263,13 +263,19 @@ class ViewModel:
             return self._last_frame
         n, m = self.n, self.m
         t = max(stamp for _k, stamp, _x in rows.values())
-        y0_full = self.leader_ref.derivatives(t, [0.0] * (m * (n + 1)))
-        y0 = [y0_full[a * (n + 1)] for a in range(m)]
+        buf = [0.0] * (m * (n + 1))
+
+        def leader_at(at: float) -> list[float]:
+            full = self.leader_ref.derivatives(at, buf)
+            return [full[a * (n + 1)] for a in range(m)]
+
+        y0 = leader_at(t)
         y = {i: [x[a * n] for a in range(m)] for i, (_k, _s, x) in rows.items()}
         agents: dict[int, dict[str, Any]] = {}
         for i, (step, stamp, _x) in rows.items():
             q = self.index[i]
             off = self.offsets[i]
+            y0 = leader_at(stamp)  # each agent against the leader at its own sample time
             track = [y[i][a] - off[a] - y0[a] for a in range(m)]
             # (15) on formation-relative outputs: deg*y_i - sum_j a_ij y_j - b_i y0.
             deg = sum(self.adj[q]) + self.bvec[q]
@@ -302,7 +308,7 @@ class ViewModel:
                 "holding": holding,
                 "health": h,
             }
-        self._last_frame = {"t": t, "y0": y0, "agents": agents}
+        self._last_frame = {"t": t, "y0": leader_at(t), "agents": agents}
         return self._last_frame
 
     _last_frame: dict[str, Any] | None = None
@@ -496,7 +502,7 @@ def downsampling_entries(ns: str, agent_ids: list[int], rate_hz: float) -> dict[
     a frame aligns every agent on one plant step, so those are drained raw)."""
     exprs = [keys.leader_ref(ns)]
     for i in agent_ids:
-        exprs += [keys.agent_state(ns, i), keys.plant_cmd(ns, i)]
+        exprs += [keys.agent_state(ns, i), keys.plant_cmd(ns, i), keys.plant_meas(ns, i)]
     rules = [{"key_expr": e, "freq": float(rate_hz)} for e in exprs]
     return {"downsampling": [{"messages": ["put"], "flows": ["ingress"], "rules": rules}]}
 
@@ -890,6 +896,78 @@ _HEALTH_SCHEMA: dict[str, Any] = {
 }
 
 
+# -- the layout -------------------------------------------------------------------------------
+
+
+def build_layout(ns: str = keys.DEFAULT_NS, agent_ids: tuple[int, ...] = (1, 2, 3, 4)) -> str:
+    """The shipped Foxglove layout (``tools/foxglove_layout.json``), made with the SDK's own
+    layout types (``foxglove.layouts``): a 3-D panel on the scene, plots of the per-agent
+    series, a health table, the log, and the raw measurements (docs/viewer.md)."""
+    import foxglove.layouts as fl
+
+    def series(path: str, label: str) -> Any:
+        return fl.PlotSeries(value=path, label=label)
+
+    def plot(title: str, field_path: str) -> Any:
+        paths = [
+            series(f"/{view_topic(ns, f'agent/{i}')}.{field_path}", f"agent {i}") for i in agent_ids
+        ]
+        return fl.PlotPanel(title=title, config=fl.PlotConfig(paths=paths, show_legend=True))
+
+    scene = fl.ThreeDeePanel(
+        title="swarm: agents, slots, leader, links",
+        config=fl.ThreeDeeConfig(
+            follow_tf=FRAME_ID,
+            topics={
+                f"/{view_topic(ns, 'scene')}": fl.BaseRendererSceneUpdateTopicSettings(visible=True)
+            },
+        ),
+    )
+    plots = fl.SplitContainer(
+        direction="column",
+        items=[
+            fl.SplitItem(content=plot("tracking error |y - offset - y0|", "tracking_error_norm")),
+            fl.SplitItem(content=plot("consensus error |e|", "consensus_error_norm")),
+            fl.SplitItem(content=plot("u (axis 0)", "u[0]")),
+            fl.SplitItem(content=plot("nu = f + g u + d_hat (axis 0)", "nu[0]")),
+        ],
+    )
+    health = fl.TablePanel(
+        title="health", config=fl.TableConfig(topic_path=f"/{view_topic(ns, 'health')}.agents")
+    )
+    logs = fl.LogPanel(title="log", config=fl.LogConfig(topic_to_render=f"/{ns}/_log"))
+    raw = fl.RawMessagesPanel(
+        title="rejected", config=fl.RawMessagesConfig(topic_path=f"/{ns}/{REJECTED_TOPIC}")
+    )
+    layout = fl.Layout(
+        content=fl.SplitContainer(
+            direction="row",
+            items=[
+                fl.SplitItem(
+                    proportion=3,
+                    content=fl.SplitContainer(
+                        direction="column",
+                        items=[
+                            fl.SplitItem(proportion=2, content=scene),
+                            fl.SplitItem(
+                                content=fl.TabContainer(
+                                    tabs=[
+                                        fl.TabItem(title="health", content=health),
+                                        fl.TabItem(title="log", content=logs),
+                                        fl.TabItem(title="rejected", content=raw),
+                                    ]
+                                )
+                            ),
+                        ],
+                    ),
+                ),
+                fl.SplitItem(proportion=2, content=plots),
+            ],
+        )
+    )
+    return layout.to_json()
+
+
 # -- the subcommand ----------------------------------------------------------------------------
 
 
@@ -1010,7 +1088,8 @@ def run(args: argparse.Namespace) -> int:
     cpu = (t.user - cpu0.user) + (t.system - cpu0.system)
     print(
         f"swarm view: {counters['frames']} frames, {counters['published']} messages, "
-        f"{counters['rejected']} rejected, {counters['errors']} errors, cpu {cpu:.2f} s "
+        f"{counters['rejected']} rejected, {counters['errors']} errors, "
+        f"{counters['received']} received, cpu {cpu:.2f} s "
         f"(stopped by {why[0]})",
         file=sys.stderr,
     )
