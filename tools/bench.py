@@ -1236,6 +1236,7 @@ SECTION_NAMES = (
     "swarm",
     "bare",
     "ardupilot",
+    "viewer",
 )
 
 
@@ -1309,6 +1310,8 @@ def collect(
                 from .bench_ardupilot import bench_ardupilot
 
                 results.update(bench_ardupilot(tmp))
+            elif name == "viewer":
+                results.update(bench_viewer(sizes, tmp))
             results.setdefault("section_wall_s", {})[name] = time.monotonic() - t_section
             done[0] += 1
     if "cost_ratio_detail" in results or "search_detail" in results:
@@ -1318,6 +1321,109 @@ def collect(
     results["targets"] = check_targets(results)
     say("done")
     return results
+
+
+def bench_viewer(sizes: Sizes, tmp: Path) -> dict[str, Any]:
+    """``viewer_cpu_cores``: the CPU of ``swarm view`` at 30 Hz (the issue-16 budget: <= 0.1
+    core), measured on ``swarm run paper_case1 --mode realtime --view`` with a Foxglove
+    WebSocket client subscribed to every channel (when the ``websockets`` package is there),
+    over the steady middle of the run (start-up excluded)."""
+    import json as _json
+    import socket
+
+    import psutil
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    duration = max(4.0, sizes.realtime_seconds)
+    out = tmp / "viewer"
+    argv = [sys.executable, "-m", "tools.cli", "run", "paper_case1", "--mode", "realtime"]
+    argv += ["--set", f"sim.duration={duration}", "--set", f"sim.rms_window=[0, {duration}]"]
+    argv += ["--out", str(out), "--quiet", "--no-record", "--view", str(port)]
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    result: dict[str, Any] = {"viewer_cpu_cores": None, "viewer_client": False}
+    frames = [0]
+    stop = threading.Event()
+    try:
+        from websockets.sync.client import connect
+    except ImportError:
+        connect = None
+
+    def client() -> None:
+        deadline = time.monotonic() + 60.0
+        while not stop.is_set() and time.monotonic() < deadline:
+            try:
+                ws = connect(
+                    f"ws://127.0.0.1:{port}",
+                    subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"],
+                    open_timeout=2.0,
+                )
+                break
+            except OSError:
+                time.sleep(0.2)
+        else:
+            return
+        result["viewer_client"] = True
+        subscribed: set[int] = set()
+        try:
+            while not stop.is_set():
+                try:
+                    msg = ws.recv(timeout=0.5)
+                except TimeoutError:
+                    continue
+                if isinstance(msg, str):
+                    body = _json.loads(msg)
+                    if body.get("op") == "advertise":
+                        subs = [
+                            {"id": ch["id"], "channelId": ch["id"]}
+                            for ch in body["channels"]
+                            if ch["id"] not in subscribed
+                        ]
+                        subscribed.update(ch["id"] for ch in body["channels"])
+                        ws.send(_json.dumps({"op": "subscribe", "subscriptions": subs}))
+                else:
+                    frames[0] += 1
+        except Exception:  # the viewer went away at the end of the run
+            pass
+        finally:
+            ws.close()
+
+    thread = threading.Thread(target=client, daemon=True) if connect is not None else None
+    if thread is not None:
+        thread.start()
+    try:
+        pid = None
+        deadline = time.monotonic() + 90.0
+        while pid is None and time.monotonic() < deadline and proc.poll() is None:
+            try:
+                rows = _json.loads((out / "processes.json").read_text())
+                pid = next((r["pid"] for r in rows if r["role"] == "viewer"), None)
+            except (OSError, ValueError):
+                pass
+            time.sleep(0.2)
+        if pid is not None:
+            viewer = psutil.Process(pid)
+            time.sleep(min(3.0, duration / 3))  # start-up: imports, session, first frames
+            c0, w0 = viewer.cpu_times(), time.monotonic()
+            time.sleep(duration / 2)
+            c1, w1 = viewer.cpu_times(), time.monotonic()
+            used = (c1.user - c0.user) + (c1.system - c0.system)
+            result["viewer_cpu_cores"] = used / (w1 - w0)
+            result["viewer_window_s"] = w1 - w0
+        proc.wait(timeout=300)
+    except psutil.Error:
+        pass
+    finally:
+        stop.set()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if thread is not None:
+            thread.join(timeout=5.0)
+    result["viewer_frames_received"] = frames[0]
+    result["viewer_rate_hz"] = 30.0
+    return result
 
 
 def _prefixed(prefix: str, values: dict[str, Any]) -> dict[str, Any]:
