@@ -267,7 +267,7 @@ def test_hub_acl_denies_by_default_and_names_every_process(certs_dir: Path):
     acl = entries["access_control"]
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     names = {cn for s in acl["subjects"] for cn in s["cert_common_names"]}
-    assert names == {"agent-1", "agent-2", "agent-3", "plant", "leader", "recorder"}
+    assert names == {"agent-1", "agent-2", "agent-3", "plant", "leader", "recorder", "viewer"}
     rule_ids = {r["id"] for r in acl["rules"]}
     subject_ids = {s["id"] for s in acl["subjects"]}
     for policy in acl["policies"]:
