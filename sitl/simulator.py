@@ -16,6 +16,7 @@ leader tables), with an in-memory hand-over instead of Zenoh. One step k:
 from __future__ import annotations
 
 import math
+import os
 import time
 from array import array
 from collections.abc import Callable, Mapping, Sequence
@@ -30,9 +31,10 @@ from bus.codec import Decoder, encode_meas, encode_ref
 from bus.faults import PLANT_ID, FaultPlan
 
 from .failsafe import scenario_failsafe
-from .metrics import DIVERGENCE_BOUND, compute_metrics
+from .metrics import DIVERGENCE_BOUND, MetricsStream, compute_metrics
 from .plant import Plant
 from .scenario import Scenario
+from .tracefile import FIELDS, TraceWriter, load_chunks
 
 
 @dataclass
@@ -75,6 +77,11 @@ class Trace:
 
     @classmethod
     def load(cls, path: str) -> Trace:
+        """A ``trace.npz``, or a streamed chunk folder (``sitl.tracefile``; a run that died
+        leaves one, readable up to its last chunk)."""
+        if os.path.isdir(path):
+            c = load_chunks(path)
+            return cls(**{k: c[k] for k in (*FIELDS, "ids", "t", "n", "m", "steps_done")})
         z = np.load(path)
         return cls(
             ids=[int(i) for i in z["ids"]],
@@ -117,10 +124,18 @@ def trace_metrics(
     )
 
 
+def metrics_stream(sc: Scenario, ids: Sequence[int]) -> MetricsStream:
+    """``trace_metrics`` fed chunk by chunk (``sitl.tracefile.TraceWriter``): same numbers."""
+    off = None
+    if any(a.extra.get("offset") for a in sc.agents):
+        off = np.array([sc.agent_spec(i).extra.get("offset") or [0.0] * sc.m for i in ids])
+    return MetricsStream(ids, sc.n, sc.m, sc.edges, sc.b, sc.rms_window, off)
+
+
 @dataclass
 class SimResult:
     metrics: dict[str, Any]
-    trace: Trace
+    trace: Trace | None  # None when it streamed to a folder
     nodes: dict[int, AgentNode] = field(default_factory=dict)
     wall_s: float = 0.0
 
@@ -230,22 +245,21 @@ class InProcessSimulator:
                 events.setdefault(math.ceil(o.t_back / dt - 1e-9), []).append(("back", o.agent))
         return events
 
-    def run(self, progress: Callable[[int, int], None] | None = None) -> SimResult:
+    def run(
+        self,
+        progress: Callable[[int, int], None] | None = None,
+        trace_dir: str | None = None,
+        chunk_steps: int | None = None,
+    ) -> SimResult:
+        """Run the scenario. The trace streams in chunks of ``chunk_steps`` rows (default 1 s)
+        to ``trace_dir`` (``sitl.tracefile``; the result's ``trace`` is then None) or, without
+        one, into memory; the metrics are computed from the stream either way."""
         sc, ids, nodes, plant = self.sc, self.ids, self.nodes, self.plant
         n, m, dt, steps = sc.n, sc.m, sc.dt, sc.steps
         N = len(ids)
-        tr = Trace(
-            ids=list(ids),
-            t=np.arange(steps + 1) * dt,
-            x=np.full((steps + 1, N, m * n), np.nan),
-            x_hat=np.full((steps + 1, N, m * n), np.nan),
-            y0=np.zeros((steps + 1, m * (n + 1))),
-            u=np.zeros((steps + 1, N, m)),
-            d=np.zeros((steps + 1, N, m)),
-            d_hat=np.zeros((steps + 1, N, m)),
-            n=n,
-            m=m,
-        )
+        chunk = chunk_steps or max(1, round(1.0 / dt))
+        stream = metrics_stream(sc, ids)
+        writer = TraceWriter(trace_dir, ids, n, m, dt, steps + 1, chunk, metrics=stream)
         ref = [0.0] * (m * (n + 1))
         u_applied = self.u_applied
         self._zero_u = [0.0] * m
@@ -255,16 +269,29 @@ class InProcessSimulator:
         events = self._outage_events()
         failsafe = self.failsafe if (faulty_cmds or events) else None
         hidden = [math.nan] * (m * n)
-        # Rows are appended to flat C arrays and viewed as numpy once at the end: numpy
-        # item assignment per step costs more than the step itself, and lists of lists
-        # would keep ~2 kB of float objects alive per step (more memory, slower long runs).
-        rec_x, rec_xh, rec_y0, rec_u, rec_d, rec_dh = (array("d") for _ in range(6))
+        # Rows are appended to flat C arrays and moved to the trace writer one chunk at a
+        # time: numpy item assignment per step costs more than the step itself, and lists of
+        # lists would keep ~2 kB of float objects alive per step (more memory, slower runs).
+        recs = {name: array("d") for name in FIELDS}
+        rec_x, rec_xh, rec_y0, rec_u, rec_d, rec_dh = (recs[name] for name in FIELDS)
+        widths = {name: int(np.prod(shape)) for name, shape in writer.shapes.items()}
+
+        def move() -> None:
+            """The recorded rows into the writer's chunk buffer (rows from ``writer.k0``)."""
+            for name, rec in recs.items():
+                rows = len(rec) // widths[name]
+                if rows:  # (the buffer's view must be gone before the array is cleared)
+                    shape = (rows, *writer.shapes[name])
+                    writer.buf[name][:rows] = np.frombuffer(rec, dtype=float).reshape(shape)
+                del rec[:]
+
         diverged = False
         # isfinite(v) and |v| < bound, in C: bound.__gt__(nan) is False.
         below_bound = float(DIVERGENCE_BOUND).__gt__
         row_x = [v for x in plant.x for v in x]
         wall0 = time.perf_counter()
         report_every = max(1, steps // 100)
+        done = 0
         for k in range(steps):
             t = self.now = k * dt
             for what, i in events.get(k, ()):
@@ -317,39 +344,45 @@ class InProcessSimulator:
                 diverged = True
             for d in plant.d_last:
                 rec_d.extend(d)
+            done = k + 1
             if diverged:
                 break
             row_x = [v for x in plant.x for v in x]  # also the next step's record
             if not all(map(below_bound, map(abs, row_x))):
                 diverged = True
                 break
+            if writer.full(k):
+                move()
+                writer.flush()
             if progress is not None and k % report_every == 0:
                 progress(k, steps)
-        done = len(rec_u) // (N * m)
         if not diverged:
             t = steps * dt
             rec_y0.extend(self.leader.derivatives(t, ref))
             rec_x.extend([v for x in plant.x for v in x])
-        with np.errstate(all="ignore"):
-            rows = len(rec_x) // (N * m * n)
-            tr.x[:rows] = np.frombuffer(rec_x, dtype=float).reshape(rows, N, m * n)
-            tr.y0[:rows] = np.frombuffer(rec_y0, dtype=float).reshape(rows, m * (n + 1))
-            if done:
-                tr.x_hat[:done] = np.frombuffer(rec_xh, dtype=float).reshape(done, N, m * n)
-                tr.u[:done] = np.frombuffer(rec_u, dtype=float).reshape(done, N, m)
-                tr.d_hat[:done] = np.frombuffer(rec_dh, dtype=float).reshape(done, N, m)
-                tr.d[:done] = np.frombuffer(rec_d, dtype=float).reshape(done, N, m)
-        tr.steps_done = done
+        rows_x = len(rec_x) // widths["x"]
+        move()
+        writer.close(writer.k0 + rows_x - 1, done)
+        tr: Trace | None = None
+        if trace_dir is None:
+            tr = Trace(
+                ids=list(ids),
+                n=n,
+                m=m,
+                steps_done=done,
+                t=np.arange(steps + 1) * dt,
+                **writer.arrays(),
+            )
         wall = time.perf_counter() - wall0
-        metrics = trace_metrics(
-            sc,
-            tr,
-            "inproc",
-            diverged,
+        metrics = stream.result(
+            scenario=sc.name,
+            mode="inproc",
+            steps=done,
+            diverged=diverged,
             extra={
                 "dt": dt,
                 "wall_s": wall,
-                "realtime_factor": (tr.steps_done * dt) / wall if wall > 0 else None,
+                "realtime_factor": (done * dt) / wall if wall > 0 else None,
                 "per_agent": {str(i): nodes[i].counters() for i in ids},
                 "rejected_messages": [nodes[i].rejected_total() for i in ids],
                 "faults": self.faults.counters() if self.faults else {},

@@ -9,6 +9,7 @@ import logging
 import math
 
 from sitl.simulator import InProcessSimulator, Outage
+from sitl.tracefile import consolidate
 
 from .common import (
     Progress,
@@ -52,13 +53,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def simulate(args: argparse.Namespace, quiet: bool = False) -> tuple[dict, object]:
+def simulate(
+    args: argparse.Namespace, quiet: bool = False, trace_dir: str | None = None
+) -> tuple[dict, object]:
+    """Run in-process; the trace streams to ``trace_dir`` (a chunk folder) if given."""
     sc = load_scenario(args)
     plan = fault_plan(sc, args)
     outages = getattr(args, "outage", [])
     sim = InProcessSimulator(sc, plan, outages, rejoin=not getattr(args, "no_rejoin", False))
     progress = None if quiet else Progress(f"sim {sc.name}")
-    result = sim.run(progress=progress)
+    result = sim.run(progress=progress, trace_dir=trace_dir)
     if progress is not None:
         progress(1, 1)
         progress.done()
@@ -75,11 +79,14 @@ def simulate(args: argparse.Namespace, quiet: bool = False) -> tuple[dict, objec
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
-    metrics, result = simulate(args, quiet=args.quiet or args.json)
-    if args.out:
-        d = out_dir(args.out)
+    d = out_dir(args.out) if args.out else None
+    # The trace streams to DIR/trace/ in 1 s chunks as it runs, and is folded into
+    # DIR/trace.npz at the end (sitl/tracefile.py): memory does not grow with duration.
+    stream = str(d / "trace") if d is not None else None
+    metrics, _result = simulate(args, quiet=args.quiet or args.json, trace_dir=stream)
+    if d is not None and stream is not None:
+        consolidate(stream, d / "trace.npz")
         write_json(d / "metrics.json", metrics)
-        result.trace.save(str(d / "trace.npz"))
     if args.json:
         print(json.dumps(metrics, indent=2))
     else:
