@@ -80,7 +80,8 @@ from sitl.failsafe import scenario_failsafe
 from sitl.metrics import DIVERGENCE_BOUND
 from sitl.plant import Plant
 from sitl.scenario import BUS_KEYS, Scenario
-from sitl.simulator import Trace, trace_metrics
+from sitl.simulator import Trace, metrics_stream, trace_metrics
+from sitl.tracefile import TraceWriter
 
 from .fastpath import PolledInbox
 from .lockstep_inbox import LockstepInbox
@@ -136,6 +137,8 @@ class ProcessOptions:
     # Delayed samples enter the law through the smooth leader estimates (docs/delay.md), so
     # a few ms between samples cost little accuracy and save Zenoh's per-message CPU.
     state_every: int = 1
+    # The plant's trace streams to OUT/trace/ in chunks of this many seconds (sitl/tracefile.py)
+    trace_chunk_s: float = 1.0
 
 
 def _as_list(value: Any, name: str) -> list[str]:
@@ -210,6 +213,7 @@ def options_from_args(sc: Scenario, args: argparse.Namespace) -> ProcessOptions:
         rt_priority=args.rt_priority or None,
         secure=Path(args.secure) if getattr(args, "secure", None) else None,
         state_every=sc.state_every,
+        trace_chunk_s=getattr(args, "trace_chunk", None) or ProcessOptions.trace_chunk_s,
     )
 
 
@@ -289,6 +293,14 @@ def add_process_args(p: argparse.ArgumentParser) -> None:
         "(--connect tls/HOST:PORT) as a client with this process's own certificate",
     )
     p.add_argument("--out", default=None, help="folder for the final report (and the trace)")
+    p.add_argument(
+        "--trace-chunk",
+        type=float,
+        default=None,
+        metavar="S",
+        help="plant: write the trace to OUT/trace/ in chunks of S seconds of samples (default "
+        "1): the most a killed plant loses",
+    )
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
     add_fault_args(p)
 
@@ -661,20 +673,24 @@ class PlantProcess(_Part):
         self.decoder = Decoder(sc.n, sc.m)
         self.seq = SeqCounter()
         n, m, steps, N = sc.n, sc.m, self.steps, len(self.ids)
-        # np.full, not np.zeros: zeros are mapped lazily and the resident memory would grow
-        # page by page through the run; the whole trace is reserved (touched) here instead.
-        self.trace = Trace(
-            ids=list(self.ids),
-            t=np.arange(steps + 1) * self.dt,
-            x=np.full((steps + 1, N, m * n), np.nan),
-            x_hat=np.full((steps + 1, N, m * n), np.nan),
-            y0=np.full((steps + 1, m * (n + 1)), 0.0),
-            u=np.full((steps + 1, N, m), 0.0),
-            d=np.full((steps + 1, N, m), 0.0),
-            d_hat=np.full((steps + 1, N, m), np.nan),
-            n=n,
-            m=m,
+        # The trace streams to OUT/trace/ one chunk at a time, from a writer thread, and the
+        # metrics are computed from the stream: the plant's memory is one chunk (and the RMS
+        # window), not the run (an hour reserved 1.15 GB up front). Without --out, in memory.
+        folder = opts.out / "trace" if opts.out is not None else None
+        self.tracer = TraceWriter(
+            folder,
+            self.ids,
+            n,
+            m,
+            self.dt,
+            steps + 1,
+            max(1, round(opts.trace_chunk_s / self.dt)),
+            metrics=metrics_stream(sc, self.ids),
+            fills={"d_hat": np.nan},
+            threaded=folder is not None,
         )
+        self.last_row = -1  # the last row whose state is recorded
+        self.steps_done = 0
         self.ref = [0.0] * (m * (n + 1))
         self.u = [[0.0] * m for _ in self.ids]
         self.last_cmd_step = [-1] * N
@@ -689,6 +705,25 @@ class PlantProcess(_Part):
     def peers(self) -> list[tuple[str, int | None]]:
         return [("leader", 0), *(("agent", i) for i in self.ids)]
 
+    @property
+    def trace(self) -> Trace:
+        """The whole trace so far (without --out only: with it, the trace is on disk)."""
+        w = self.tracer
+        if w.folder is not None:
+            raise RuntimeError("the plant's trace streams to disk: Trace.load(OUT/trace.npz)")
+        arrays = w.arrays()
+        # The chunk not yet handed over.
+        for name in arrays:
+            arrays[name][w.k0 : w.k0 + w.chunk] = w.buf[name][: w.rows - w.k0]
+        return Trace(
+            ids=list(self.ids),
+            t=np.arange(w.rows) * self.dt,
+            n=self.sc.n,
+            m=self.sc.m,
+            steps_done=self.steps_done,
+            **arrays,
+        )
+
     def subscribe(self, bus: Bus) -> None:
         self.cmd_slots = [self.feed(bus, keys.plant_cmd(self.ns, i), "cmd", i) for i in self.ids]
         self.publishers = {i: bus.publisher(keys.plant_meas(self.ns, i)) for i in self.ids}
@@ -697,9 +732,12 @@ class PlantProcess(_Part):
     def _record_state(self, k: int) -> None:
         t = k * self.dt
         self.leader.derivatives(t, self.ref)
-        self.trace.y0[k] = self.ref
+        buf, r = self.tracer.buf, k - self.tracer.k0
+        buf["y0"][r] = self.ref
+        x = buf["x"]
         for q in range(len(self.ids)):
-            self.trace.x[k, q] = self.plant.x[q]
+            x[r, q] = self.plant.x[q]
+        self.last_row = k
 
     def _publish_meas(self, k: int) -> list[tuple[Any, bytes]]:
         t = k * self.dt
@@ -712,21 +750,24 @@ class PlantProcess(_Part):
 
     def _integrate(self, k: int) -> bool:
         """Record u, d of step k and advance to k + 1; False once diverged."""
-        sc, tr, plant, t = self.sc, self.trace, self.plant, k * self.dt
+        sc, w, plant, t = self.sc, self.tracer, self.plant, k * self.dt
         n, m = sc.n, sc.m
+        r, tu, td = k - w.k0, w.buf["u"], w.buf["d"]
         for q, i in enumerate(self.ids):
-            tr.u[k, q] = self.u[q]
+            tu[r, q] = self.u[q]
             model = sc.models[i]
             for a in range(m):
                 xa = plant.x[q][a * n : (a + 1) * n]
-                tr.d[k, q, a] = model.d(xa, t) if m == 1 else model.d(xa, t, a)
+                td[r, q, a] = model.d(xa, t) if m == 1 else model.d(xa, t, a)
+        if w.full(k):
+            w.flush()  # row k is complete: its state, input and disturbance
         try:
             plant.step(t, self.u, self.dt)
         except (OverflowError, ValueError, ZeroDivisionError):
             self.diverged = True
         if self.diverged or not _bounded(plant.x):
             self.diverged = True
-            tr.steps_done = k + 1
+            self.steps_done = k + 1
             log.warning("plant: diverged at step %d (t = %.3f s)", k, t)
             return False
         self.step = k + 1
@@ -827,7 +868,7 @@ class PlantProcess(_Part):
             if not self._integrate(k):
                 break
         if not self.diverged:
-            self.trace.steps_done = self.steps
+            self.steps_done = self.steps
         self.wall_s = time.perf_counter() - wall0
         self.exit_reason = "diverged" if self.diverged else "done"
         return EXIT_OK
@@ -848,7 +889,7 @@ class PlantProcess(_Part):
             return EXIT_OK
         if self.step < self.steps:
             return self._stopped_or(EXIT_STOPPED, f"stopped at step {self.step}")
-        self.trace.steps_done = self.steps
+        self.steps_done = self.steps
         self.exit_reason = "done"
         return EXIT_OK
 
@@ -897,17 +938,20 @@ class PlantProcess(_Part):
         return out
 
     def finish(self, bus: Bus, code: int) -> None:
+        # Whatever the exit, the rows so far reach the disk (a failed run keeps OUT/trace/).
+        self.tracer.close(self.last_row, self.steps_done or self.step)
         if self.opts.out is None or code != EXIT_OK:
             return
         from .common import out_dir, write_json
 
         d = out_dir(self.opts.out)
-        self.trace.save(str(d / TRACE_NAME))
-        metrics = trace_metrics(
-            self.sc,
-            self.trace,
-            self.opts.mode,
-            self.diverged,
+        self.tracer.consolidate(d / TRACE_NAME)
+        assert self.tracer.metrics is not None
+        metrics = self.tracer.metrics.result(
+            scenario=self.sc.name,
+            mode=self.opts.mode,
+            steps=self.steps_done,
+            diverged=self.diverged,
             extra={"dt": self.dt, "wall_s": self.wall_s, "plant": self.report()},
         )
         write_json(d / "metrics.json", metrics)

@@ -52,7 +52,6 @@ from bus.codec import Decoder
 from bus.security import HUB_ROLE, secure_config_entries, warn_if_insecure
 from bus.transport import Bus, make_config
 from sitl.scenario import Scenario
-from sitl.simulator import Trace
 
 from .common import (
     Progress,
@@ -73,7 +72,6 @@ from .processes import (
     TX_QUEUE_KEY,
     StopFlag,
     read_report,
-    trace_metrics,
     tx_queue_batches,
 )
 from .supervise import RESTART_POLICIES, RestartPolicy
@@ -843,11 +841,18 @@ class Launcher:
     def finish(self) -> int:
         sc, args = self.sc, self.args
         trace_path = self.out / TRACE_NAME
+        # The plant computed the metrics from its streamed trace (sitl/tracefile.py) and
+        # wrote them with the trace; the launcher adds what the other parts know, and never
+        # loads the trace (an hour of it is ~1 GB).
         try:
-            trace = Trace.load(str(trace_path))
-        except (OSError, ValueError, KeyError) as exc:
-            print(f"swarm run: the plant wrote no usable {trace_path}: {exc}", file=sys.stderr)
+            base = json.loads((self.out / "metrics.json").read_text())
+            if not trace_path.exists():
+                raise OSError(f"no {trace_path}")
+        except (OSError, ValueError) as exc:
+            print(f"swarm run: the plant wrote no usable trace/metrics: {exc}", file=sys.stderr)
             return 1
+        for key in ("dt", "wall_s", "plant"):
+            base.pop(key, None)
         plant = read_report(self.out, "plant", 0) or {}
         agents = {i: read_report(self.out, "agent", i) or {} for i in sc.agent_ids}
         health = self.health_snapshot()
@@ -857,7 +862,7 @@ class Launcher:
         extra = {
             "dt": sc.dt,
             "wall_s": wall,
-            "realtime_factor": (trace.steps_done * sc.dt) / wall if wall > 0 else None,
+            "realtime_factor": (base["steps"] * sc.dt) / wall if wall > 0 else None,
             "per_agent": {str(i): counters[i] for i in sc.agent_ids},
             "overruns": [int(loops[i].get("overruns", 0)) for i in sc.agent_ids],
             "loop_jitter_us_p99": [loops[i].get("loop_jitter_us_p99") for i in sc.agent_ids],
@@ -891,7 +896,7 @@ class Launcher:
             "overrides": list(args.overrides),
             "seed": args.seed,
         }
-        metrics = trace_metrics(sc, trace, self.mode, bool(plant.get("diverged", False)), extra)
+        metrics = {**base, **extra}
         write_json(self.out / "metrics.json", metrics)
         if args.json:
             print(json.dumps(metrics, indent=2))
