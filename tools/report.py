@@ -243,7 +243,7 @@ def max_relative_difference(given: Mapping[str, Any], recomputed: Mapping[str, A
 class RunReport:
     folder: Path
     metrics: dict[str, Any]
-    source: str  # "trace.npz", "run.mcap" or "" (metrics only)
+    source: str  # "trace.npz", "trace/" (streamed chunks), "run.mcap" or "" (metrics only)
     trace: Trace | None = None
     scenario: Scenario | None = None
     recomputed: dict[str, Any] | None = None
@@ -267,6 +267,13 @@ def load_run(folder: str | Path, scenario: str | None = None, align: str = "auto
         rep.notes.append(str(exc))
     if (d / "trace.npz").exists():
         rep.trace, rep.source = Trace.load(str(d / "trace.npz")), "trace.npz"
+    elif (d / "trace" / "index.json").exists():  # streamed, never folded: the run died
+        rep.trace, rep.source = Trace.load(str(d / "trace")), "trace/"
+        rep.notes.append(
+            f"streamed trace {d / 'trace'}: the run did not finish; samples up to "
+            f"t = {rep.trace.steps_done * float(rep.trace.t[1] - rep.trace.t[0]):.3f} s "
+            f"({rep.trace.steps_done} steps)"
+        )
     elif (d / RECORDING_NAME).exists():
         if rep.scenario is None:
             raise ScenarioError(
