@@ -115,7 +115,7 @@ def test_a_plant_killed_mid_run_leaves_a_trace_report_reads(tmp_path):
             if first is not None and time.monotonic() - first >= 2.5:
                 break
         time.sleep(0.01)
-    assert first is not None, wait_done(proc)[1]
+    assert first is not None, wait_done(proc)
     os.kill(pid_of(tmp_path, "plant", 0), signal.SIGKILL)
     # The sim time the plant had reached (less the first chunk's write latency: a lower bound).
     t_kill = time.monotonic() - first + chunk_s
@@ -142,7 +142,7 @@ import resource, sys
 sys.argv = ["x"]
 from sitl.scenario import load
 from sitl.simulator import InProcessSimulator
-sc = load("paper_case1", ["sim.duration={duration}"])
+sc = load("paper_case1", ["sim.duration={duration}", "sim.rms_window=[1.0, 2.0]"])
 InProcessSimulator(sc).run(trace_dir=r"{tmp_path / "trace"}")
 print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
 """
