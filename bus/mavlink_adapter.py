@@ -13,34 +13,34 @@ Typical use (the agent process)::
     frame = SwarmFrame(47.397742, 8.545594, 488.0)
     with VehicleLink("udp:127.0.0.1:14540", frame) as link:
         link.wait_connected()               # HEARTBEAT -> "px4" or "ardupilot"
-        link.wait_ready()                   # EKF origin and a fresh position
+        link.wait_ready()                   # EKF origin and a fresh position (cold start: ~42 s)
         link.arm(); link.takeoff(5.0)
         link.wait_until(lambda s: s.pos_enu[2] > 4.5, 20.0, "take-off altitude")
         link.start_offboard()               # PX4: stream, then OFFBOARD; ArduPilot: GUIDED
         while running:
-            s = link.state()                # swarm-frame position/velocity, stamp, age
+            s = link.law_state()            # the reference the law flies on (swarm frame)
             u = law(s, neighbours)          # commanded acceleration, ENU
             link.send_consensus(u) if inputs_fresh else link.hold("consensus input stale")
         link.land()
 
-How consensus output becomes setpoints. Per axis the consensus law treats the
-vehicle as a double integrator (paper Remark 1: x = [position, velocity],
-u = commanded acceleration). The autopilot keeps its own cascaded position ->
-velocity -> acceleration loops, so sending u alone (acceleration-only) would
-leave it without position feedback and sending a position alone would let its
-loop fight the law. Each streamed setpoint therefore carries
+How consensus output becomes setpoints (``mapping="reference"``, the default; the
+design and its measurements on ArduPilot's own SITL are in docs/field-guide.md,
+section 3). Per axis the consensus law treats the vehicle as a double integrator
+(paper Remark 1: x = [position, velocity], u = commanded acceleration). Autopilots
+follow *trajectories* (ArduPilot GUIDED reshapes anything else with its own jerk-
+and acceleration-limited shaping), so ``send_consensus(u)`` integrates u into a
+reference trajectory (``bus.reference_trajectory``: the exact zero-order-hold double
+integrator, limited to what the autopilot follows, on a leash to the vehicle), and
+every streaming tick sends that reference, extrapolated to the send time (+
+``lead_s``), as a consistent position + velocity + acceleration target.
+``law_state()`` is what the law flies on: the reference, blended with the measured
+vehicle by ``feedback`` (0: a cascade, the vehicle's lag outside the law's loop);
+``applied_acceleration()`` is the limited u, for the law's disturbance observer.
 
-  a_sp = u,
-  v_sp = v + u tau,
-  p_sp = p + v tau + u tau^2 / 2,
-
-the state the commanded motion reaches ``tau`` ahead of the freshest measured
-state (p, v), with tau = age of that measurement + half a setpoint period: the
-setpoint is held by the autopilot for one period, so its position and velocity
-errors average to zero over that period and its loops only act on what the
-feed-forward does not achieve (drag, wind, model error), which the law then sees
-as a disturbance it is designed to reject. The setpoint is recomputed at every
-streaming tick from the latest u and the freshest state.
+``mapping="state"`` is the first design, kept to reproduce why it was replaced:
+the measured state moved ``tau`` ahead with u (``p + v tau + u tau^2/2``,
+``v + u tau``, ``u``). It rides on the vehicle's lagged, noisy measurement and
+diverged on real ArduCopter (RMS 13-54 m).
 
 type_mask: 0x0C00 (use position, velocity and acceleration; ignore yaw and yaw
 rate). Both PX4 offboard (pos+vel+acc: acceleration and velocity as
@@ -52,8 +52,8 @@ Safety: every setpoint is clamped to ``LinkLimits`` (acceleration norm,
 horizontal / climb / descent speed, geofence box in swarm ENU) with a
 rate-limited log line; nothing non-finite is ever sent (refused, counted, and
 the link holds); ``hold()`` and the feed watchdog (no ``send_consensus`` /
-``send_setpoint`` for ``feed_timeout_s``) stream a hold at the present
-position, still in OFFBOARD/GUIDED. If this process dies the autopilot's own
+``send_setpoint`` for ``feed_timeout_s``) stream a hold at the vehicle's stopping
+point, still in OFFBOARD/GUIDED. If this process dies the autopilot's own
 failsafe acts (PX4 COM_OF_LOSS_T -> COM_OBL_RC_ACT; ArduPilot GUID_TIMEOUT).
 """
 
@@ -769,7 +769,7 @@ class VehicleLink:
         return True
 
     def hold(self, reason: str = "hold requested") -> None:
-        """Stream a hold at the present position until the next send_* call."""
+        """Stream a hold at the stopping point until the next send_* call."""
         with self._lock:
             self.reference.disengage()  # consensus resumes from where the vehicle is then
             if self._source != "hold":
