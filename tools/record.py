@@ -768,20 +768,25 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def session_config(
-    args: argparse.Namespace, ns: str, agent_ids: list[int], extra: dict[str, object]
+    args: argparse.Namespace,
+    ns: str,
+    agent_ids: list[int],
+    extra: dict[str, object],
+    role: str = "recorder",
 ) -> Any:
-    """The recorder's Zenoh config: a peer, or (``--secure``) an mTLS client of the hub."""
+    """An outside observer's Zenoh config (the recorder's, the viewer's): a peer, or
+    (``--secure``) an mTLS client of the hub with that role's read-only certificate."""
     if args.secure is None:
         return make_config(listen=args.listen, connect=args.connect, extra=extra)
     if args.listen:
         # A client that accepted links would be a path around the hub's rules.
-        raise ValueError("--secure: the recorder connects to the hub only; drop --listen")
+        raise ValueError(f"--secure: the {role} connects to the hub only; drop --listen")
     if not args.connect:
         raise ValueError("--secure needs --connect tls/HOST:PORT (the hub)")
     from bus.security import process_name, secure_config_entries
 
     entries = secure_config_entries(
-        Path(args.secure), process_name("recorder"), ns, "recorder", None, agent_ids
+        Path(args.secure), process_name(role), ns, role, None, agent_ids
     )
     return make_config(mode="client", connect=args.connect, extra={**entries, **extra})
 

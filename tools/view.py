@@ -55,12 +55,18 @@ import zenoh
 from bus import keys
 from bus.codec import REASONS, Decoder
 from bus.messages import KIND_CMD, KIND_HEALTH, KIND_MEAS, KIND_REF, KIND_STATE
-from bus.transport import Bus, make_config
+from bus.transport import Bus
 from sitl.metrics import graph_matrices
 from sitl.scenario import Scenario
 
 from .common import add_scenario_args, load_scenario
-from .record import LIVELINESS_SCHEMA, LIVELINESS_TOPIC, REJECTED_SCHEMA, REJECTED_TOPIC
+from .record import (
+    LIVELINESS_SCHEMA,
+    LIVELINESS_TOPIC,
+    REJECTED_SCHEMA,
+    REJECTED_TOPIC,
+    session_config,
+)
 from .record import message_schemas as record_schemas
 
 log = logging.getLogger("swarm.view")
@@ -1018,24 +1024,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def session_config(
-    args: argparse.Namespace, ns: str, agent_ids: list[int], extra: dict[str, object]
-) -> Any:
-    """The viewer's Zenoh config: a peer, or (``--secure``) an mTLS client of the hub."""
-    if args.secure is None:
-        return make_config(listen=args.listen, connect=args.connect, extra=extra)
-    if args.listen:
-        raise ValueError("--secure: the viewer connects to the hub only; drop --listen")
-    if not args.connect:
-        raise ValueError("--secure needs --connect tls/HOST:PORT (the hub)")
-    from bus.security import process_name, secure_config_entries
-
-    entries = secure_config_entries(
-        Path(args.secure), process_name("viewer"), ns, "viewer", None, agent_ids
-    )
-    return make_config(mode="client", connect=args.connect, extra={**entries, **extra})
-
-
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
     sc = load_scenario(args)
@@ -1049,7 +1037,7 @@ def run(args: argparse.Namespace) -> int:
 
     extra = downsampling_entries(ns, list(sc.agent_ids), args.rate)
     try:
-        config = session_config(args, ns, list(sc.agent_ids), extra)
+        config = session_config(args, ns, list(sc.agent_ids), extra, role="viewer")
     except FileNotFoundError as exc:
         print(f"swarm view: error: {exc}", file=sys.stderr)
         return 2
