@@ -62,13 +62,10 @@ from sitl.scenario import Scenario
 from .processes import (
     _WAIT_SLICE_S,
     EXIT_OK,
-    EXIT_PEER_GONE,
     EXIT_STOPPED,
-    EXIT_TIMEOUT,
     TX_QUEUE_KEY,
     AgentProcess,
     ProcessOptions,
-    _names,
     _Part,
     die_with_parent,
     session_config,
@@ -351,29 +348,10 @@ class AgentHostProcess(_Part):
             # (a timeout or a liveliness wake) or ran longer than a slice (a flood).
             if items and time.monotonic() - started <= _WAIT_SLICE_S:
                 continue
-            if self.gone("plant", 0):
-                self.plant_left = True  # the run is over (not an error of these agents)
-                self._set_reason(f"the plant left at step {k}")
-                log.info("%s: %s", self.name, self.exit_reason)
-                return EXIT_OK
-            gone: set[int] = set()
-            for a in to_act:
-                if a.sensed:
-                    gone |= {j for j, ok in a.arrived.items() if not ok and self.gone("agent", j)}
-                    if not a.ref_ok and self.gone("leader", 0):
-                        gone.add(0)
-            if gone:
-                return self._stopped_or(
-                    EXIT_PEER_GONE,
-                    f"step {k}: {_names(sorted(gone))} went away while {self.name} waited for "
-                    f"{self._what(to_sense, to_act)}",
-                )
-            if time.monotonic() - started > self.opts.step_timeout:
-                return self._stopped_or(
-                    EXIT_TIMEOUT,
-                    f"step {k} (t = {t:.3f} s): waited {self.opts.step_timeout:g} s for "
-                    f"{self._what(to_sense, to_act)}",
-                )
+            what = self._what(to_sense, to_act)
+            verdict = self._lockstep_wait_verdict(k, t, to_act, started, what)
+            if verdict is not None:
+                return verdict
 
     def _wait_slot(self, to_sense: list[AgentProcess], to_act: list[AgentProcess]) -> int:
         """The ring of an input the step still waits for (a meas first, then a state or ref)."""

@@ -574,6 +574,39 @@ class _Part:
         self.exit_reason = reason
         return code
 
+    def _lockstep_wait_verdict(
+        self, k: int, t: float, waiting: Iterable[Any], started: float, what: str
+    ) -> int | None:
+        """After a quiet lockstep wait: how it ends, or None to keep waiting.
+
+        EXIT_OK if the plant left (the run is over, not an error of these agents);
+        EXIT_PEER_GONE if a neighbour or the leader that one of ``waiting`` (agents that
+        have sensed step k) still waits for went away; EXIT_TIMEOUT past ``step_timeout``.
+        The one check of a single agent process and of an agent host.
+        """
+        if self.gone("plant", 0):
+            self.plant_left = True
+            code = self._stopped_or(EXIT_OK, f"the plant left at step {k}")
+            log.info("%s: %s", self.name, self.exit_reason)
+            return code
+        gone: set[int] = set()
+        for a in waiting:
+            if a.sensed:
+                gone |= {j for j, ok in a.arrived.items() if not ok and self.gone("agent", j)}
+                if not a.ref_ok and self.gone("leader", 0):
+                    gone.add(0)
+        if gone:
+            return self._stopped_or(
+                EXIT_PEER_GONE,
+                f"step {k}: {_names(sorted(gone))} went away while {self.name} waited for {what}",
+            )
+        if time.monotonic() - started > self.opts.step_timeout:
+            return self._stopped_or(
+                EXIT_TIMEOUT,
+                f"step {k} (t = {t:.3f} s): waited {self.opts.step_timeout:g} s for {what}",
+            )
+        return None
+
     def _wait_for_peers(self) -> int:
         needed = self.peers() + list(self.opts.wait_for)
         assert self.watcher is not None
@@ -1265,27 +1298,9 @@ class AgentProcess(_Part):
             # (a timeout or a liveliness wake) or ran longer than a slice (a flood).
             if items and time.monotonic() - started <= _WAIT_SLICE_S:
                 continue
-            if self.gone("plant", 0):
-                self.plant_left = True  # the run is over (not an error of this agent)
-                self.exit_reason = f"the plant left at step {self.k}"
-                log.info("agent %d: %s", self.id, self.exit_reason)
-                return EXIT_OK
-            if self.sensed:
-                gone = [j for j, ok in self.arrived.items() if not ok and self.gone("agent", j)]
-                if not self.ref_ok and self.gone("leader", 0):
-                    gone.append(0)
-                if gone:
-                    return self._stopped_or(
-                        EXIT_PEER_GONE,
-                        f"step {self.k}: {_names(gone)} went away while this agent waited for "
-                        f"{what()}",
-                    )
-            if time.monotonic() - started > self.opts.step_timeout:
-                return self._stopped_or(
-                    EXIT_TIMEOUT,
-                    f"step {self.k} (t = {self.t:.3f} s): waited {self.opts.step_timeout:g} s "
-                    f"for {what()}",
-                )
+            verdict = self._lockstep_wait_verdict(self.k, self.t, (self,), started, what())
+            if verdict is not None:
+                return verdict
 
     def _handle_lockstep(self, items: Iterable[tuple[str, int, bytes]]) -> None:
         node, k, t, peek, c = self.node, self.k, self.t, self.peek, self.counters
