@@ -224,17 +224,8 @@ class AgentHostProcess(_Part):
         with contextlib.ExitStack() as stack:
             opened: dict[int, Bus] = {}
             for i, config in configs.items():
-                bus = Bus(config, ns=self.ns)
-                try:
-                    bus.open()
-                except Exception as exc:  # zenoh.ZError: e.g. the listen port is taken
-                    log.error(
-                        "%s: cannot open the Zenoh session (listen %s, connect %s): %s",
-                        self.name,
-                        self.opts.listen,
-                        self.opts.connect,
-                        exc,
-                    )
+                bus = self._open_bus(config)
+                if bus is None:
                     return 2
                 opened[i] = stack.enter_context(bus)
             primary = opened[self.ids[0]]

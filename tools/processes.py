@@ -511,17 +511,8 @@ class _Part:
             log.error("%s: %s", self.name, exc)
             return 2
         code = EXIT_OK
-        bus = Bus(config, ns=self.ns)
-        try:
-            bus.open()
-        except Exception as exc:  # zenoh.ZError: e.g. the listen port is taken
-            log.error(
-                "%s: cannot open the Zenoh session (listen %s, connect %s): %s",
-                self.name,
-                self.opts.listen,
-                self.opts.connect,
-                exc,
-            )
+        bus = self._open_bus(config)
+        if bus is None:
             return 2
         with self.stop, bus:
             self.watcher = bus.watch_liveliness(self.inbox.wake)
@@ -535,6 +526,22 @@ class _Part:
         if code != EXIT_OK:
             log.error("%s: exit %d: %s", self.name, code, self.exit_reason)
         return code
+
+    def _open_bus(self, config: Any) -> Bus | None:
+        """The session opened on ``config``, or None with the reason logged (exit 2)."""
+        bus = Bus(config, ns=self.ns)
+        try:
+            bus.open()
+        except Exception as exc:  # zenoh.ZError: e.g. the listen port is taken
+            log.error(
+                "%s: cannot open the Zenoh session (listen %s, connect %s): %s",
+                self.name,
+                self.opts.listen,
+                self.opts.connect,
+                exc,
+            )
+            return None
+        return bus
 
     def _go_realtime(self, priority: int) -> None:
         from firmware_py.realtime import try_realtime
