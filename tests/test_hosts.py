@@ -46,6 +46,12 @@ def test_the_packing_rule_fits_the_machine():
     assert max(map(len, pack_agents(list(range(1, 65)), cores=16))) == AGENTS_PER_HOST
     with pytest.raises(ValueError, match="agents-per-process"):
         pack_agents(ids, per_process=0)
+    # With the control period: a host's one thread steps ~2000 agent-steps a second.
+    assert pack_agents(ids, dt=0.001) == [[1, 2], [3, 4]]  # paper case 1 at 1 kHz
+    assert pack_agents(ids, dt=0.002) == [[1, 2, 3, 4]]
+    assert pack_agents(many, dt=0.02) == [many[:8], many[8:]]  # 50 Hz: hosts of 8
+    assert pack_agents(ids, dt=0.0001) == [[1], [2], [3], [4]]  # 10 kHz: one per process
+    assert pack_agents(ids, per_process=4, dt=0.001) == [ids]  # the flag wins
     assert packing_text([[1, 2, 3, 4]]) == "agents 1-4 in 1 host"
     assert packing_text([[1, 2], [3, 4]]) == "agents 1-4 in 2 hosts (1-2, 3-4)"
     assert packing_text([[1], [2], [3], [4]]) == "agents 1-4 in 4 processes"

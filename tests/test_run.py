@@ -48,8 +48,8 @@ def test_split_endpoint_and_default():
 
 @pytest.mark.parametrize(
     ("layout", "packing"),
-    [([], [[1, 2, 3, 4]]), (["--agents-per-process", "2"], [[1, 2], [3, 4]])],
-    ids=["one-host", "two-hosts"],
+    [(["--agents-per-process", "4"], [[1, 2, 3, 4]]), ([], [[1, 2], [3, 4]])],
+    ids=["one-host", "two-hosts (the default at 1 kHz)"],
 )
 def test_lockstep_run_with_link_faults_equals_the_in_process_simulator(tmp_path, layout, packing):
     # Faults apply in the receiving agent on simulated time: deterministic over Zenoh too,
@@ -143,7 +143,7 @@ def test_a_killed_agent_stops_the_run_naming_it_and_leaves_no_process(tmp_path):
         os.kill(agent3, signal.SIGKILL)
         _, err = wait_done(proc)
     assert proc.returncode != 0
-    assert f"agents 1-4 (pid {agent3}) was killed by SIGKILL" in err  # agent 3's host
+    assert f"agents 3-4 (pid {agent3}) was killed by SIGKILL" in err  # agent 3's host
     assert_all_gone([p["pid"] for p in procs])
     assert not (tmp_path / "metrics.json").exists()  # no metrics from an incomplete run
 

@@ -8,11 +8,11 @@ every part connects there and the peers mesh by gossip; outside sessions (e.g.
 ``swarm record`` on another terminal) join at the same endpoint.
 
 Agents are packed into agent hosts (``tools.hosts``: one process, one Zenoh session and
-one loop for several agents) by ``pack_agents``: as few hosts as the machine needs, at
-most ``AGENTS_PER_HOST`` agents each and at most one host per core beyond the first
-(all agents in one host on a 2-core machine); ``--agents-per-process N`` packs N per
-process, 1 being the field layout (one process per agent). The packing is printed at
-start ("agents 1-4 in 1 host").
+one loop for several agents) by ``pack_agents``: as many agents per host as one thread
+steps in time at the scenario's rate (``agents_per_host``: 2 at 1 kHz, up to
+``AGENTS_PER_HOST`` at low rates); ``--agents-per-process N`` packs N per process, 1
+being the field layout (one process per agent). The packing is printed at start
+("agents 1-4 in 2 hosts (1-2, 3-4)").
 
 Writes DIR/processes.json ([{role, id, pid, restarts, agents}]: an agent process's
 ``id`` is its first agent, ``agents`` every agent it hosts) once the processes are started
@@ -91,9 +91,13 @@ log = logging.getLogger("swarm.run")
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 DEFAULT_SECURE_LISTEN = "tls/127.0.0.1:7447"
-# A host steps its agents one after the other in one period (~60-100 us each at 1 kHz with
-# its share of Zenoh): up to 8 fit well inside a 1 ms step on a laptop core.
+# A host steps its agents one after the other in one period, in one Python thread. Measured
+# on a 2-core VM (paper case 1, 1 kHz, load 1-5): one host of 4 agents used 0.84 core and
+# overran 7-10 % of its periods (worst RMS 7e-5..5e-4); two hosts of 2 overran 0.1 %
+# (worst 1e-7..4e-6), as one process per agent does. So a host takes about 2000
+# agent-steps a second, and at most 8 agents at low rates (vehicles at 50 Hz).
 AGENTS_PER_HOST = 8
+HOST_AGENT_STEPS_PER_S = 2000.0
 _POLL_S = 0.1
 
 
@@ -186,8 +190,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="N",
         help="agents per agent process (an agent host: one session and one loop for N agents);"
         " 1 is the field layout, one process per agent. Default: packed to fit the machine "
-        f"(at most {AGENTS_PER_HOST} per host, at most one host per core beyond the first; "
-        "all agents in one host on 2 cores)",
+        "(as many per host as one thread steps in time at the scenario's rate: 2 at 1 kHz, "
+        f"at most {AGENTS_PER_HOST})",
     )
     p.add_argument("--json", action="store_true", help="print metrics.json instead of the table")
     p.add_argument("--quiet", action="store_true", help="no progress display")
@@ -224,16 +228,25 @@ def _endpoint(proto: str, host: str, port: int) -> str:
 # -- packing -----------------------------------------------------------------------------------
 
 
+def agents_per_host(dt: float) -> int:
+    """How many agents one host steps in time at control period ``dt`` (1 kHz: 2)."""
+    return max(1, min(AGENTS_PER_HOST, int(HOST_AGENT_STEPS_PER_S * dt + 1e-9)))
+
+
 def pack_agents(
-    ids: Sequence[int], per_process: int | None = None, cores: int | None = None
+    ids: Sequence[int],
+    per_process: int | None = None,
+    cores: int | None = None,
+    dt: float | None = None,
 ) -> list[list[int]]:
     """The agents of each agent process, in ``ids`` order (contiguous, balanced).
 
-    ``per_process`` N: ceil(len / N) processes. Default (None): hosts = ceil(len /
-    ``AGENTS_PER_HOST``), at most ``cores - 1`` (one core is left to the plant, the
-    leader and the recorder) and at least 1: every agent in one host on 2 cores, 16
-    agents in 2 hosts of 8 on 4 cores. Fewer processes cost less CPU (one interpreter,
-    one session, one set of wake-ups); more hosts only help once a host's period is full.
+    ``per_process`` N: ceil(len / N) processes. Default with the control period ``dt``:
+    ceil(len / ``agents_per_host(dt)``) hosts (1 kHz: hosts of 2; 500 Hz: of 4), since a
+    host's one thread must step all its agents every period. Without ``dt``: hosts =
+    ceil(len / ``AGENTS_PER_HOST``), at most ``cores - 1`` and at least 1. Fewer processes
+    cost less CPU (one interpreter, one session, one set of wake-ups), as long as a
+    host's period is not full.
     """
     ids = list(ids)
     if not ids:
@@ -242,6 +255,8 @@ def pack_agents(
         if per_process < 1:
             raise ValueError(f"--agents-per-process must be >= 1, got {per_process}")
         hosts = -(-len(ids) // per_process)
+    elif dt is not None:
+        hosts = -(-len(ids) // agents_per_host(dt))
     else:
         cores = cores if cores is not None else (os.cpu_count() or 1)
         hosts = max(1, min(-(-len(ids) // AGENTS_PER_HOST), cores - 1))
@@ -451,7 +466,7 @@ class Launcher:
         per = getattr(self.args, "agents_per_process", None)
         if not self.hosts_agents:
             per = 1
-        return pack_agents(self.sc.agent_ids, per)
+        return pack_agents(self.sc.agent_ids, per, dt=self.sc.dt)
 
     def record_decimate(self) -> int:
         """Realtime: 10, so the recorder's share of CPU stays small; lockstep: every sample."""
