@@ -530,16 +530,10 @@ class VehicleLink:
         ``None``: the autopilot does not report that stage (no GPS_RAW_INT, no pre-arm bit
         in SYS_STATUS); such a stage is shown but never waited for.
         """
-        s = self.state()
         with self._lock:
             need_global = self._origin_source != "configured"
             gps = None if self._gps_fix is None else self._gps_fix >= 3
-            position = (
-                self._vframe is not None
-                and s is not None
-                and s.age <= self.state_timeout_s
-                and (not need_global or self._home_amsl is not None)
-            )
+            position = self._missing_for_position() is None  # what wait_ready waits for
             armed = self._armed
             airborne = armed and (self._relative_alt or 0.0) > 0.5
             return [
@@ -713,19 +707,19 @@ class VehicleLink:
         it will start. With ``mapping="state"``: the measured state. None if the vehicle's
         state is unknown.
         """
+        if self.mapping == "state":
+            return self.state()
         t = self._clock() if now is None else now
         with self._lock:
             measured = self._measured_now(t)
             if measured is None:
                 return None
-            if self.mapping == "reference" and self.reference.engaged:
+            if self.reference.engaged:
                 ref_p, ref_v, _ = self.reference.at(t)
                 f = self.feedback
                 pos = ref_p + f * (measured[0] - ref_p)
                 vel = ref_v + f * (measured[1] - ref_v)
                 return VehicleState(pos, vel, t, 0.0)
-        if self.mapping == "state":
-            return self.state()
         return VehicleState(measured[0], measured[1], t, 0.0)
 
     def _measured_now(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
